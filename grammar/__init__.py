@@ -1,0 +1,1 @@
+"""The base SceneScript grammar, shipped as package data (sslang.grammar)."""

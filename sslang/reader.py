@@ -1,0 +1,417 @@
+"""Reading scene text into a :class:`~sslang.scene.Scene`, with located diagnostics.
+
+Two paths, one language. Every line first meets a *fast path* generated per
+command from its declaration: one compiled regular expression of the canonical
+line (``make_wall, id=<int>, a_x=<number>, ...``), typed conversions, and range
+checks. Real ASE files take this path for every line, so reading with full
+validation costs about what a plain ``split``/``float`` reader costs. Any line
+the fast path does not accept goes to the *general path*, which accepts the
+lenient superset (any spaces, CRLF, blank lines, ``#`` comments, aliases such
+as ``wall_id=``), and which explains what is wrong: the column, what was
+expected (from the Lark grammar for syntax, from the declaration for keys and
+values) and a "did you mean" for misspelt commands and keys.
+
+All diagnostics of a file are collected. In strict mode (the default) any error
+raises :class:`~sslang.errors.SceneError` carrying all of them; in lenient mode
+lines with errors are skipped, reported as warnings in ``Scene.warnings``, and
+the rest is kept.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
+
+from .declarations import CommandDecl
+from .errors import Diagnostic, SceneError, suggest
+from .scene import Entity, Scene
+from .values import Enum, Ident, Label, Real, Ref
+
+if TYPE_CHECKING:
+    from .language import Language
+
+__all__ = ["Reader", "read_scene"]
+
+
+@dataclass(frozen=True)
+class _FastLine:
+    """The fast path of one command, derived from its declaration."""
+
+    decl: CommandDecl
+    regex: re.Pattern[str]
+    converters: tuple  # one per parameter: text (or None when absent) -> value
+    real_checks: tuple[tuple[int, float, float], ...]  # (index, min, max) of every real parameter
+    other_checks: tuple[int, ...]  # indices checked one by one (enums, labels, refs, ids)
+    optional: bool  # whether the command has optional parameters
+
+
+def _fast_line(decl: CommandDecl) -> _FastLine:
+    parts = [re.escape(decl.name)]
+    converters = []
+    for p in decl.params:
+        group = f"({p.type.pattern})"
+        if p.optional:
+            parts.append(f"(?:, {re.escape(p.key)}={group})?")
+            conv, default = p.type.convert, p.default
+            converters.append(lambda t, _c=conv, _d=default: _d if t is None else _c(t))
+        else:
+            parts.append(f", {re.escape(p.key)}={group}")
+            converters.append(p.type.convert)
+    reals = tuple(
+        (i, p.type.min, p.type.max) for i, p in enumerate(decl.params) if isinstance(p.type, Real)  # type: ignore[attr-defined]
+    )
+    others = tuple(i for i, p in enumerate(decl.params) if not isinstance(p.type, Real))
+    return _FastLine(
+        decl,
+        re.compile("".join(parts)),
+        tuple(converters),
+        reals,
+        others,
+        any(p.optional for p in decl.params),
+    )
+
+
+class Reader:
+    """The reader of one Language. Use :meth:`Language.read` rather than building one.
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> try:
+    ...     lang.read("make_wal, id=0", "bad.ssl")
+    ... except Exception as e:
+    ...     print(e)
+    bad.ssl:1:1: error: unknown command 'make_wal'
+        make_wal, id=0
+        ^
+        did you mean 'make_wall'?
+    """
+
+    def __init__(self, language: Language):
+        self.language = language
+        self._fast = {name: _fast_line(decl) for name, decl in language.commands.items()}
+
+    def read_file(self, path: str | Path, *, lenient: bool = False) -> Scene:
+        """Read a file. Undecodable bytes are an error at their line, not a traceback."""
+        p = Path(path)
+        data = p.read_bytes()
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            line = data.count(b"\n", 0, e.start) + 1
+            col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+            raise SceneError([Diagnostic(str(path), line, col, "the file is not UTF-8 text")]) from None
+        return self.read(text, str(path), lenient=lenient)
+
+    def read(self, text: str, filename: str = "<string>", *, lenient: bool = False) -> Scene:
+        """Read scene text; raise SceneError with every diagnostic unless ``lenient``."""
+        fast = self._fast
+        lines = text.split("\n")
+        final_newline = text.endswith("\n")
+        if final_newline:
+            lines.pop()
+        entities: list[Entity] = []
+        diags: list[Diagnostic] = []
+        comments: list[tuple[int, str]] = []
+        append = entities.append
+        for number, line in enumerate(lines, 1):
+            comma = line.find(",")
+            f = fast.get(line[:comma] if comma >= 0 else line)
+            m = f.regex.fullmatch(line) if f is not None else None
+            if m is None:
+                e = self._general(line, number, filename, diags, comments, len(entities), lenient)
+                if e is not None:
+                    append(e)
+                continue
+            values = [conv(g) for conv, g in zip(f.converters, m.groups(), strict=True)]
+            for i, lo, hi in f.real_checks:
+                if not lo <= values[i] <= hi:
+                    break
+            else:
+                explicit = None
+                if f.optional:
+                    explicit = frozenset(p.key for p, g in zip(f.decl.params, m.groups(), strict=True) if p.optional and g is not None)
+                ent = Entity(f.decl, values, number, line, explicit)
+                if not f.other_checks or self._check_values(ent, filename, diags, lenient):
+                    append(ent)
+                continue
+            ent = Entity(f.decl, values, number, line)
+            if self._check_values(ent, filename, diags, lenient):
+                append(ent)
+        self._check_scene(entities, filename, diags, lenient)
+        errors = [d for d in diags if d.severity == "error"]
+        if errors:
+            raise SceneError(diags)
+        return Scene(
+            entities,
+            self.language,
+            final_newline=final_newline,
+            comments=comments,
+            filename=filename,
+            warnings=diags,
+        )
+
+    # -- value and scene checks ---------------------------------------------
+    def _check_values(self, e: Entity, filename: str, diags: list[Diagnostic], lenient: bool) -> bool:
+        ok = True
+        for p, v in zip(e.decl.params, e.values, strict=True):
+            problem = p.type.check(v)
+            if problem:
+                line, col = e.position(p.key)
+                diags.append(_diag(filename, line, col, f"{e.decl.name} {p.key}: {problem}", e.source, lenient))
+                ok = False
+            elif isinstance(p.type, Label) and v not in p.type.vocabulary:
+                line, col = e.position(p.key)
+                diags.append(
+                    Diagnostic(
+                        filename,
+                        line,
+                        col,
+                        f"{e.decl.name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
+                        e.source,
+                        "warning",
+                        suggest(str(v), p.type.vocabulary),
+                    )
+                )
+        return ok or not lenient
+
+    def _check_scene(self, entities: list[Entity], filename: str, diags: list[Diagnostic], lenient: bool) -> None:
+        ids: dict[str, dict[int, Entity]] = {}
+        dropped: set[int] = set()
+        for e in entities:
+            idp = e.decl.ident
+            if idp is None:
+                continue
+            table = ids.setdefault(e.decl.name, {})
+            v = e.values[e.decl.index(idp.key)]
+            if v in table:
+                line, col = e.position(idp.key)
+                first = table[v]
+                diags.append(
+                    _diag(filename, line, col, f"duplicate id {v}: {e.decl.name} {v} is already defined on line {first.line}",
+                          e.source, lenient)
+                )
+                dropped.add(id(e))
+            else:
+                table[v] = e  # type: ignore[index]
+        for e in entities:
+            for p, v in zip(e.decl.params, e.values, strict=True):
+                if isinstance(p.type, Ref) and v != p.type.none and v not in ids.get(p.type.command, {}):
+                    line, col = e.position(p.key)
+                    have = sorted(ids.get(p.type.command, {}))
+                    hint = f"{p.type.command} ids here: {_ranges(have)}" if have else f"the scene has no {p.type.command}"
+                    if p.type.none is not None:
+                        hint += f"; {p.type.none} means none"
+                    diags.append(
+                        _diag(filename, line, col, f"{e.decl.name} {p.key}={v}: no {p.type.command} with id {v}",
+                              e.source, lenient, hint)
+                    )
+                    dropped.add(id(e))
+        if lenient and dropped:
+            entities[:] = [e for e in entities if id(e) not in dropped]
+
+    # -- the general path -----------------------------------------------------
+    def _general(
+        self,
+        raw: str,
+        number: int,
+        filename: str,
+        diags: list[Diagnostic],
+        comments: list[tuple[int, str]],
+        index: int,
+        lenient: bool,
+    ) -> Entity | None:
+        line = raw[:-1] if raw.endswith("\r") else raw
+        comment = ""
+        hash_at = line.find("#")
+        if hash_at >= 0:
+            comment = line[hash_at + 1 :]
+            line = line[:hash_at]
+        body = line.strip()
+        if not body:
+            if hash_at >= 0:
+                comments.append((index, comment))
+            return None
+        before = len(diags)
+
+        def err(col: int, message: str, hint: str = "") -> None:
+            diags.append(_diag(filename, number, col, message, raw, lenient, hint))
+
+        lead = len(line) - len(line.lstrip())
+        pieces = _split(line)  # [(text, start column 0-based)]
+        name, name_at = pieces[0][0].strip(), pieces[0][1]
+        name_col = name_at + (len(pieces[0][0]) - len(pieces[0][0].lstrip())) + 1
+        decl = self.language.commands.get(name)
+        if decl is None:
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+                self._syntax(line, number, filename, diags, raw, lenient)
+                return None
+            hint = suggest(name, list(self.language.commands))
+            if not hint:
+                hint = "known commands: " + ", ".join(self.language.commands)
+            err(lead + 1, f"unknown command '{name}'", hint)
+            return None
+        values: dict[int, object] = {}
+        given: dict[int, tuple[str, int]] = {}
+        last_index = -1
+        out_of_order = False
+        for text, at in pieces[1:]:
+            if "=" not in text:
+                if not text.strip():
+                    self._syntax(line, number, filename, diags, raw, lenient)
+                    return None
+                col = at + len(text) - len(text.lstrip()) + 1
+                err(col, f"{name} takes key=value parameters; got '{text.strip()}'", self._expected_at(decl, last_index))
+                continue
+            key_text, _, value_text = text.partition("=")
+            key = key_text.strip()
+            key_col = at + len(key_text) - len(key_text.lstrip()) + 1
+            value_col = at + len(key_text) + 1 + len(value_text) - len(value_text.lstrip()) + 1
+            if key not in decl._index:
+                hint = suggest(key, list(decl._index))
+                err(key_col, f"unknown key '{key}' for {name}", hint or "keys: " + ", ".join(decl.keys))
+                continue
+            i = decl.index(key)
+            p = decl.params[i]
+            if i in given:
+                err(key_col, f"duplicate key '{p.key}' in {name} (first given at column {given[i][1]})")
+                continue
+            given[i] = (key, key_col)
+            if i < last_index:
+                out_of_order = True
+            last_index = max(last_index, i)
+            try:
+                v = p.type.parse(value_text)
+            except ValueError as e:
+                err(value_col, f"{name} {p.key}: {e}", f"{name} expects {p.key}={p.type.placeholder()}")
+                continue
+            problem = p.type.check(v)
+            if problem:
+                err(value_col, f"{name} {p.key}: {problem}")
+                continue
+            values[i] = v
+        missing = [p for i, p in enumerate(decl.params) if i not in given and not p.optional]
+        if missing:
+            shown = ", ".join(f"{p.key}={p.type.placeholder()}" for p in missing[:3])
+            more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
+            err(len(line.rstrip()) + 1, f"{name} is missing {shown}{more}",
+                f"{name} expects " + ", ".join(f"{p.key}=" for p in decl.params if not p.optional))
+        if out_of_order and len(diags) == before:
+            msg = f"keys of {name} are out of order; they are written " + ", ".join(decl.keys)
+            if lenient:
+                diags.append(Diagnostic(filename, number, lead + 1, msg + " (reordered)", raw, "warning"))
+            else:
+                err(lead + 1, msg, "`sslang fmt` writes them in order")
+        if len(diags) != before and any(d.severity == "error" or lenient for d in diags[before:]):
+            if not (lenient and out_of_order and all(d.severity == "warning" for d in diags[before:])):
+                return None
+        ordered = [values[i] if i in values else p.default for i, p in enumerate(decl.params)]
+        explicit = frozenset(decl.params[i].key for i in given)
+        e = Entity(decl, ordered, number, raw, explicit, comment)
+        for p, v in zip(decl.params, ordered, strict=True):
+            if isinstance(p.type, Label) and v not in p.type.vocabulary:
+                col = e.position(p.key)[1]
+                diags.append(Diagnostic(filename, number, col,
+                                        f"{name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
+                                        raw, "warning", suggest(str(v), p.type.vocabulary)))
+        return e
+
+    def _expected_at(self, decl: CommandDecl, last_index: int) -> str:
+        nxt = next((p for p in decl.params[last_index + 1 :]), None)
+        if nxt is None:
+            return f"{decl.name} takes no more parameters"
+        return f"{decl.name} expects {nxt.key}={nxt.type.placeholder()}"
+
+    def _syntax(self, line: str, number: int, filename: str, diags: list[Diagnostic], raw: str, lenient: bool) -> None:
+        """A syntax error located and explained by the Lark grammar."""
+        try:
+            self.language.lark.parse(line)
+        except UnexpectedInput as e:
+            col = getattr(e, "column", 1) or 1
+            if isinstance(e, UnexpectedEOF):
+                col = len(line.rstrip()) + 1
+            expected = _pretty_expected(self.language, getattr(e, "expected", None) or getattr(e, "allowed", None) or ())
+            if isinstance(e, UnexpectedToken):
+                got = f"'{e.token}'" if e.token.type != "$END" else "the end of the line"
+            elif isinstance(e, UnexpectedCharacters):
+                got = repr(line[col - 1]) if col - 1 < len(line) else "the end of the line"
+            else:
+                got = "the end of the line"
+            diags.append(_diag(filename, number, col, f"syntax error: unexpected {got}", raw, lenient,
+                               f"expected {expected}" if expected else ""))
+            return
+        diags.append(_diag(filename, number, 1, "syntax error", raw, lenient))
+
+
+def _pretty_expected(language: Language, names) -> str:  # noqa: ANN001
+    shown = []
+    for n in sorted(set(names)):
+        if n in ("$END", "_NL", "COMMENT"):
+            continue
+        try:
+            pat = language.lark.get_terminal(n).pattern
+        except KeyError:
+            shown.append(n)
+            continue
+        if pat.type == "str":
+            shown.append(f"'{pat.value}'")
+        elif n == "NUMBER":
+            shown.append("a number")
+        elif n == "INT":
+            shown.append("an integer")
+        elif n == "WORD":
+            shown.append("a word")
+        else:
+            shown.append(n.lower())
+    return " or ".join(shown[:8]) + (" ..." if len(shown) > 8 else "")
+
+
+def _split(line: str) -> list[tuple[str, int]]:
+    out = []
+    start = 0
+    for i, c in enumerate(line):
+        if c == ",":
+            out.append((line[start:i], start))
+            start = i + 1
+    out.append((line[start:], start))
+    return out
+
+
+def _diag(filename: str, line: int, col: int, message: str, source: str, lenient: bool, hint: str = "") -> Diagnostic:
+    if lenient:
+        message += " (line skipped)"
+    return Diagnostic(filename, line, col, message, source, "warning" if lenient else "error", hint)
+
+
+def _ranges(ids: list[int]) -> str:
+    out = []
+    i = 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        out.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
+        i = j + 1
+    return ", ".join(out[:6]) + (" ..." if len(out) > 6 else "")
+
+
+def read_scene(text: str, language: Language | None = None, filename: str = "<string>", *, lenient: bool = False) -> Scene:
+    """Read scene text with ``language`` (the base language by default).
+
+    >>> scene = read_scene("make_window, id=2000, wall_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, "
+    ...                    "position_z=1.5, width=1.0, height=1.0", lenient=True)
+    >>> len(scene), [str(w).splitlines()[0] for w in scene.warnings]
+    (0, ['<string>:1:33: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
+    """
+    if language is None:
+        from .language import load_language
+
+        language = load_language()
+    return language.read(text, filename, lenient=lenient)
+
+
+# The names this module checks by kind; imported here so the checks stay in one place.
+_ = (Enum, Ident)
