@@ -20,7 +20,10 @@ the rest is kept.
 from __future__ import annotations
 
 import re
+from bisect import bisect_left
 from dataclasses import dataclass
+from itertools import repeat
+from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,7 +32,7 @@ from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput
 from .declarations import CommandDecl
 from .errors import Diagnostic, SceneError, suggest
 from .scene import Entity, Scene
-from .values import Enum, Ident, Label, Real, Ref
+from .values import Enum, Ident, Integer, Label, Real, Ref
 
 if TYPE_CHECKING:
     from .language import Language
@@ -44,9 +47,11 @@ class _FastLine:
     decl: CommandDecl
     regex: re.Pattern[str]
     converters: tuple  # one per parameter: text (or None when absent) -> value
-    real_checks: tuple[tuple[int, float, float], ...]  # (index, min, max) of every real parameter
-    other_checks: tuple[int, ...]  # indices checked one by one (enums, labels, refs, ids)
+    range_checks: tuple[tuple[int, float, float], ...]  # (index, min, max) of reals and integers
+    labels: tuple[tuple[int, frozenset[str]], ...]  # (index, vocabulary) of class labels (unknown: a warning)
     optional: bool  # whether the command has optional parameters
+    ident: int  # index of the id parameter, or -1
+    refs: tuple[tuple[int, str, object], ...]  # (index, target command, none value) of references
 
 
 def _fast_line(decl: CommandDecl) -> _FastLine:
@@ -61,17 +66,25 @@ def _fast_line(decl: CommandDecl) -> _FastLine:
         else:
             parts.append(f", {re.escape(p.key)}={group}")
             converters.append(p.type.convert)
-    reals = tuple(
-        (i, p.type.min, p.type.max) for i, p in enumerate(decl.params) if isinstance(p.type, Real)  # type: ignore[attr-defined]
+    # The patterns already admit only valid ids, references and enumeration values,
+    # so what is left to check per line is numeric ranges and label vocabularies.
+    ranges = tuple(
+        (i, p.type.min, p.type.max)  # type: ignore[attr-defined]
+        for i, p in enumerate(decl.params)
+        if isinstance(p.type, Real) or (isinstance(p.type, Integer) and not isinstance(p.type, Ident | Ref))
     )
-    others = tuple(i for i, p in enumerate(decl.params) if not isinstance(p.type, Real))
+    labels = tuple((i, frozenset(p.type.vocabulary)) for i, p in enumerate(decl.params) if isinstance(p.type, Label))
+    ident = next((i for i, p in enumerate(decl.params) if isinstance(p.type, Ident)), -1)
+    refs = tuple((i, p.type.command, p.type.none) for i, p in enumerate(decl.params) if isinstance(p.type, Ref))
     return _FastLine(
         decl,
         re.compile("".join(parts)),
         tuple(converters),
-        reals,
-        others,
+        ranges,
+        labels,
         any(p.optional for p in decl.params),
+        ident,
+        refs,
     )
 
 
@@ -113,46 +126,90 @@ class Reader:
         final_newline = text.endswith("\n")
         if final_newline:
             lines.pop()
-        entities: list[Entity] = []
         diags: list[Diagnostic] = []
-        comments: list[tuple[int, str]] = []
-        append = entities.append
+        general: list[Entity] = []
+        comments: list[tuple[int, str]] = []  # (line number, text) until entities are placed
+        # Pass 1, per line: only the match. Lines that match their command's canonical
+        # pattern are collected per command; everything else takes the general path.
+        buckets: dict[str, list] = {name: [] for name in fast}
+        matchers = {name: (f.regex.fullmatch, buckets[name].append) for name, f in fast.items()}
+        missing = (None, None)
         for number, line in enumerate(lines, 1):
-            comma = line.find(",")
-            f = fast.get(line[:comma] if comma >= 0 else line)
-            m = f.regex.fullmatch(line) if f is not None else None
+            fullmatch, keep = matchers.get(line[: line.find(",")], missing)
+            m = fullmatch(line) if fullmatch is not None else None
             if m is None:
-                e = self._general(line, number, filename, diags, comments, len(entities), lenient)
+                e = self._general(line, number, filename, diags, comments, lenient)
                 if e is not None:
-                    append(e)
-                continue
-            values = [conv(g) for conv, g in zip(f.converters, m.groups(), strict=True)]
-            for i, lo, hi in f.real_checks:
-                if not lo <= values[i] <= hi:
-                    break
+                    general.append(e)
             else:
-                explicit = None
-                if f.optional:
-                    explicit = frozenset(p.key for p, g in zip(f.decl.params, m.groups(), strict=True) if p.optional and g is not None)
-                ent = Entity(f.decl, values, number, line, explicit)
-                if not f.other_checks or self._check_values(ent, filename, diags, lenient):
-                    append(ent)
-                continue
-            ent = Entity(f.decl, values, number, line)
-            if self._check_values(ent, filename, diags, lenient):
-                append(ent)
+                keep((number, m))
+        # Pass 2, per command: convert and range-check whole columns at C speed.
+        entities = general
+        self._spill = general  # lines the column pass hands back to the general path
+        for name, bucket in buckets.items():
+            if bucket:
+                entities.extend(self._columns(fast[name], bucket, filename, diags, lenient))
+        if len(entities) > len(general) or general:
+            entities.sort(key=_line_of)
         self._check_scene(entities, filename, diags, lenient)
         errors = [d for d in diags if d.severity == "error"]
         if errors:
-            raise SceneError(diags)
+            errors.sort(key=_diag_order)
+            raise SceneError(sorted(diags, key=_diag_order))
+        placed = []
+        for number, text_ in comments:
+            placed.append((bisect_left(entities, number, key=_line_of), text_))
         return Scene(
             entities,
             self.language,
             final_newline=final_newline,
-            comments=comments,
+            comments=placed,
             filename=filename,
-            warnings=diags,
+            warnings=sorted(diags, key=_diag_order),
         )
+
+    def _columns(self, f: _FastLine, bucket: list, filename: str, diags: list[Diagnostic], lenient: bool) -> list[Entity]:
+        columns = list(zip(*map(_groups, map(_second, bucket)), strict=True))
+        try:
+            values = [list(map(conv, col)) for conv, col in zip(f.converters, columns, strict=True)]
+        except ValueError:
+            # A value the loose pattern let through but the grammar rejects ("+1", "1.2.3"):
+            # such lines go to the diagnosing path, the rest stay fast.
+            good = []
+            for number, m in bucket:
+                try:
+                    [conv(g) for conv, g in zip(f.converters, m.groups(), strict=True) if g is not None]
+                    good.append((number, m))
+                except ValueError:
+                    e = self._general(m.string, number, filename, diags, [], lenient)
+                    if e is not None:
+                        self._spill.append(e)
+            return self._columns(f, good, filename, diags, lenient) if good else []
+        numbers = [n for n, _ in bucket]
+        matches = [m for _, m in bucket]
+        bad: set[int] = set()
+        for i, lo, hi in f.range_checks:
+            col = values[i]
+            if not (lo <= min(col) and max(col) <= hi):
+                bad.update(r for r, v in enumerate(col) if not lo <= v <= hi)
+        for i, vocab in f.labels:
+            if not vocab.issuperset(values[i]):
+                bad.update(r for r, v in enumerate(values[i]) if v not in vocab)
+        rows = list(zip(*values, strict=True))
+        decl = f.decl
+        if f.optional:
+            opt = [(j, p.key) for j, p in enumerate(decl.params) if p.optional]
+            explicit = [frozenset(k for j, k in opt if columns[j][r] is not None) for r in range(len(rows))]
+        else:
+            explicit = [None] * len(rows)
+        out = list(map(Entity, repeat(decl), rows, numbers, map(_string, matches), explicit))
+        if bad:
+            keep = []
+            for r, e in enumerate(out):
+                if r not in bad or self._check_values(e, filename, diags, lenient):
+                    keep.append(e)
+            return keep
+        return out
 
     # -- value and scene checks ---------------------------------------------
     def _check_values(self, e: Entity, filename: str, diags: list[Diagnostic], lenient: bool) -> bool:
@@ -179,37 +236,49 @@ class Reader:
         return ok or not lenient
 
     def _check_scene(self, entities: list[Entity], filename: str, diags: list[Diagnostic], lenient: bool) -> None:
-        ids: dict[str, dict[int, Entity]] = {}
+        fast = self._fast
+        names = list(map(_name_of, entities))
+        rows: dict[str, list[Entity]] = {}
+        ids: dict[str, set] = {name: set() for name in fast}
+        for name, f in fast.items():
+            if f.ident >= 0 or f.refs:
+                rows[name] = [e for e, n in zip(entities, names, strict=True) if n == name]
         dropped: set[int] = set()
-        for e in entities:
-            idp = e.decl.ident
-            if idp is None:
+        for name, group in rows.items():
+            f = fast[name]
+            if f.ident < 0:
                 continue
-            table = ids.setdefault(e.decl.name, {})
-            v = e.values[e.decl.index(idp.key)]
-            if v in table:
-                line, col = e.position(idp.key)
-                first = table[v]
-                diags.append(
-                    _diag(filename, line, col, f"duplicate id {v}: {e.decl.name} {v} is already defined on line {first.line}",
-                          e.source, lenient)
-                )
-                dropped.add(id(e))
-            else:
-                table[v] = e  # type: ignore[index]
-        for e in entities:
-            for p, v in zip(e.decl.params, e.values, strict=True):
-                if isinstance(p.type, Ref) and v != p.type.none and v not in ids.get(p.type.command, {}):
-                    line, col = e.position(p.key)
-                    have = sorted(ids.get(p.type.command, {}))
-                    hint = f"{p.type.command} ids here: {_ranges(have)}" if have else f"the scene has no {p.type.command}"
-                    if p.type.none is not None:
-                        hint += f"; {p.type.none} means none"
-                    diags.append(
-                        _diag(filename, line, col, f"{e.decl.name} {p.key}={v}: no {p.type.command} with id {v}",
-                              e.source, lenient, hint)
-                    )
+            col = list(map(itemgetter(f.ident), map(_values_of, group)))
+            ids[name] = set(col)
+            if len(ids[name]) == len(col):
+                continue
+            first: dict[object, Entity] = {}
+            key = f.decl.params[f.ident].key
+            for e, v in zip(group, col, strict=True):
+                if v in first:
+                    line, c = e.position(key)
+                    diags.append(_diag(filename, line, c,
+                                       f"duplicate id {v}: {name} {v} is already defined on line {first[v].line}",
+                                       e.source, lenient))
                     dropped.add(id(e))
+                else:
+                    first[v] = e
+        for name, group in rows.items():
+            for i, target, none in fast[name].refs:
+                col = list(map(itemgetter(i), map(_values_of, group)))
+                if ids[target].issuperset(col):
+                    continue
+                key = fast[name].decl.params[i].key
+                for e, v in zip(group, col, strict=True):
+                    if v != none and v not in ids[target]:
+                        line, c = e.position(key)
+                        have = sorted(ids[target])
+                        hint = f"{target} ids here: {_ranges(have)}" if have else f"the scene has no {target}"
+                        if none is not None:
+                            hint += f"; {none} means none"
+                        diags.append(_diag(filename, line, c, f"{name} {key}={v}: no {target} with id {v}",
+                                           e.source, lenient, hint))
+                        dropped.add(id(e))
         if lenient and dropped:
             entities[:] = [e for e in entities if id(e) not in dropped]
 
@@ -221,7 +290,6 @@ class Reader:
         filename: str,
         diags: list[Diagnostic],
         comments: list[tuple[int, str]],
-        index: int,
         lenient: bool,
     ) -> Entity | None:
         line = raw[:-1] if raw.endswith("\r") else raw
@@ -233,7 +301,7 @@ class Reader:
         body = line.strip()
         if not body:
             if hash_at >= 0:
-                comments.append((index, comment))
+                comments.append((number, comment))
             return None
         before = len(diags)
 
@@ -344,6 +412,18 @@ class Reader:
                                f"expected {expected}" if expected else ""))
             return
         diags.append(_diag(filename, number, 1, "syntax error", raw, lenient))
+
+
+_groups = re.Match.groups
+_second = itemgetter(1)
+_string = attrgetter("string")
+_line_of = attrgetter("line")
+_name_of = attrgetter("decl.name")
+_values_of = attrgetter("values")
+
+
+def _diag_order(d: Diagnostic) -> tuple[int, int]:
+    return (d.line, d.column)
 
 
 def _pretty_expected(language: Language, names) -> str:  # noqa: ANN001

@@ -43,7 +43,7 @@ class Entity:
         comment: str = "",
     ):
         self.decl = decl
-        self.values = tuple(values)
+        self.values = values if type(values) is tuple else tuple(values)
         #: 1-based source line (0 when the entity was not read from text)
         self.line = line
         #: the source line, kept to compute value columns on demand

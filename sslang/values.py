@@ -95,7 +95,10 @@ class Real(ValueType):
     resolution: float = 0.0
     axis: str = ""
 
-    pattern = NUMBER_PATTERN
+    # The fast reader's pattern is a superset of NUMBER over a small alphabet (three
+    # times faster to match); float() then rejects what NUMBER would, and the
+    # reader sends those lines to the diagnosing path.
+    pattern = r"-?[0-9.][-0-9.e+]*+"
     is_real = True
 
     def parse(self, text: str) -> float:
@@ -172,6 +175,8 @@ class Ident(Integer):
 
     first: int = 0
 
+    pattern = r"\d+"  # ids are never negative: the fast path accepts only what is valid
+
     def check(self, value: object) -> str:
         return "" if value >= 0 else f"id {value} is negative"  # type: ignore[operator]
 
@@ -191,6 +196,11 @@ class Ref(Integer):
 
     command: str = ""
     none: int | None = None
+
+    @property
+    def pattern(self) -> str:  # type: ignore[override]
+        # Only ids or the "none" value: anything else takes the diagnosing path.
+        return r"\d+" if self.none is None or self.none >= 0 else rf"\d+|{self.none}"
 
     def check(self, value: object) -> str:
         if value == self.none:
@@ -217,7 +227,9 @@ class Enum(ValueType):
 
     values: tuple[str, ...] = ()
 
-    pattern = WORD_PATTERN
+    @property
+    def pattern(self) -> str:  # type: ignore[override]
+        return "|".join(re.escape(v) for v in self.values)
 
     def parse(self, text: str) -> str:
         t = text.strip()

@@ -1,0 +1,151 @@
+"""``sslang compile`` and ``sslang render``: scene programs to meshes, CAD/BIM files and pictures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .cli import SCENE_SUFFIXES, ext_option, fail, language_of, read_or_exit
+from .errors import SceneError, SslangError
+
+__all__ = ["compile_command", "render_command"]
+
+
+def _options(thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool):  # noqa: ANN202
+    from .compiler import CompileOptions
+
+    try:
+        return CompileOptions(default_thickness=thickness, door_leaves=not no_leaves, window_panes=not no_panes,
+                              bbox_style=bboxes, slabs=slabs, strict=strict)
+    except SslangError as e:
+        raise click.BadParameter(str(e)) from None
+
+
+def _compile(scene, options):  # noqa: ANN001, ANN202
+    from .compiler import compile_scene
+
+    try:
+        model = compile_scene(scene, options)
+    except SceneError as e:
+        fail(str(e))
+    except SslangError as e:
+        fail(f"{scene.filename}: {e}")
+    for w in model.warnings:
+        click.echo(str(w), err=True)
+    return model
+
+
+def _guard_output(src: str, out: Path, force: bool) -> None:
+    if src != "-" and out.resolve() == Path(src).resolve():
+        fail(f"{out}: refusing to overwrite the input scene")
+    if out.suffix.lower() in SCENE_SUFFIXES:
+        fail(f"{out}: refusing to write a mesh over a scene file name (.ssl/.txt)")
+    if out.exists() and not force:
+        fail(f"{out} exists; use --force to overwrite it")
+
+
+_compile_opts = [
+    click.option("--thickness", type=float, default=0.1, show_default=True,
+                 help="Thickness (m) of walls written with thickness 0 (unspecified, as in ASE)."),
+    click.option("--no-leaves", is_flag=True, help="Leave door openings empty."),
+    click.option("--no-panes", is_flag=True, help="Leave window openings empty."),
+    click.option("--bboxes", type=click.Choice(["solid", "wireframe", "none"]), default="solid", show_default=True,
+                 help="How object boxes are built."),
+    click.option("--slabs", is_flag=True, help="Add floor and ceiling slabs under closed wall loops."),
+    click.option("--strict", is_flag=True, help="Fail on degenerate entities instead of warning."),
+]
+
+
+def _with_compile_opts(f):  # noqa: ANN001, ANN202
+    for opt in reversed(_compile_opts):
+        f = opt(f)
+    return f
+
+
+@click.command("compile")
+@click.argument("path", metavar="FILE")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="Output file: .glb, .obj, .ply, .stl, .step (sslang[cad]) or .ifc (sslang[bim]).")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@_with_compile_opts
+@ext_option
+def compile_command(path: str, output: str, force: bool, thickness: float, no_leaves: bool, no_panes: bool,
+                    bboxes: str, slabs: bool, strict: bool, exts: tuple[str, ...]) -> None:
+    """Compile a scene into watertight meshes (one named node per entity).
+
+    \b
+    Examples:
+      sslang compile examples/apartment.ssl -o apartment.glb
+      sslang compile scene.ssl -o scene.ifc --slabs
+      sslang compile examples/extensions.ssl -o ext.glb --ext prim --ext curved_wall \\
+          --ext wall_prim --ext door_state --ext pillar
+    """
+    from .export import FORMATS, export
+
+    out = Path(output)
+    kind = {"stp": "step", "gltf": "glb"}.get(out.suffix.lower().lstrip("."), out.suffix.lower().lstrip("."))
+    if kind not in FORMATS:
+        raise click.BadParameter(f"unknown output type '{out.suffix}' (use {', '.join('.' + k for k in FORMATS)})",
+                                 param_hint="-o")
+    _guard_output(path, out, force)
+    lang = language_of(exts)
+    scene = read_or_exit(lang, path)
+    for w in scene.warnings:
+        click.echo(str(w), err=True)
+    model = _compile(scene, _options(thickness, no_leaves, no_panes, bboxes, slabs, strict))
+    try:
+        export(model, out, kind)
+    except ModuleNotFoundError as e:
+        extra = FORMATS[kind]
+        fail(f"writing .{kind} needs {e.name}: pip install 'sslang[{extra}]'")
+    except SslangError as e:
+        fail(str(e))
+    n_tri = sum(len(n.faces) for n in model.nodes.values())
+    click.echo(f"{out}: {len(model.nodes)} nodes, {n_tri} triangles", err=True)
+
+
+@click.command("render")
+@click.argument("path", metavar="FILE")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Picture file (.png, .svg, .pdf).")
+@click.option("--view", type=click.Choice(["plan", "3d"]), default="plan", show_default=True)
+@click.option("--points", "cloud", type=click.Path(exists=True, dir_okay=False),
+              help="Overlay a point cloud (PLY, XYZ, NPZ, CSV[.gz] with px_world,py_world,pz_world).")
+@click.option("--compare", type=click.Path(exists=True, dir_okay=False),
+              help="Overlay a second scene (FILE in blue as ground truth, this one in red).")
+@click.option("--title", help="Title (default: the file name).")
+@click.option("--force", is_flag=True, help="Overwrite an existing picture.")
+@_with_compile_opts
+@ext_option
+def render_command(path: str, output: str, view: str, cloud: str | None, compare: str | None, title: str | None,
+                   force: bool, thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool,
+                   strict: bool, exts: tuple[str, ...]) -> None:
+    """Draw a scene: a floor plan (default) or a 3D view.
+
+    \b
+    Examples:
+      sslang render examples/apartment.ssl -o plan.png
+      sslang render gt.ssl --compare pred.ssl -o compare.png
+      sslang render scene.ssl --points semidense_points.csv.gz -o plan.png
+      sslang render examples/apartment.ssl --view 3d -o view.png
+    """
+    from . import render
+
+    out = Path(output)
+    _guard_output(path, out, force)
+    lang = language_of(exts)
+    scene = read_or_exit(lang, path)
+    try:
+        if view == "3d":
+            if compare:
+                raise click.UsageError("--compare draws floor plans only (use --view plan)")
+            model = _compile(scene, _options(thickness, no_leaves, no_panes, bboxes, slabs, strict))
+            render.render_3d(model, out, title=title)
+        else:
+            other = read_or_exit(lang, compare) if compare else None
+            render.render_plan(scene, out, compare=other, points=cloud, title=title)
+    except SslangError as e:
+        fail(str(e))
+    except ValueError as e:  # matplotlib: unknown picture format
+        fail(f"{out}: {e}")
+    click.echo(f"{out}: {view}", err=True)

@@ -1,0 +1,112 @@
+"""One-to-one matching of predictions to ground truth, and F1 from the matched pairs.
+
+Both metric families follow the paper: one Hungarian matching per class and scene (minimum total
+distance, or maximum total IoU), then a matched pair is a true positive when its score passes the
+threshold. Matching once and thresholding after makes F1 a monotone curve in the threshold and
+gives the matched distances that the appendix's median / p90 figures summarise.
+
+>>> import numpy as np
+>>> m = match(np.array([[0.01, 2.0], [3.0, 0.04]]), n_pred=2, n_gt=2)
+>>> m.values.tolist(), m.f1(0.02), m.f1(0.05)
+([0.01, 0.04], 0.5, 1.0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["ClassMatch", "canonical_order", "f1_score", "match"]
+
+
+def f1_score(tp: int, n_pred: int, n_gt: int) -> float:
+    """F1 = 2·TP / (predictions + ground truth); 0 when exactly one side is empty, 1 when both are.
+
+    >>> f1_score(3, 6, 6), f1_score(0, 0, 4), f1_score(0, 0, 0)
+    (0.5, 0.0, 1.0)
+    """
+    total = n_pred + n_gt
+    return 1.0 if total == 0 else 2.0 * tp / total
+
+
+@dataclass(frozen=True)
+class ClassMatch:
+    """The matching of one class in one scene.
+
+    ``values`` holds the score of every matched pair (a distance in metres, or an IoU), ``pairs``
+    the (prediction index, ground-truth index) of each. ``higher_is_better`` tells IoUs from
+    distances.
+    """
+
+    n_pred: int
+    n_gt: int
+    values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pairs: tuple[tuple[int, int], ...] = ()
+    higher_is_better: bool = False
+
+    def tp(self, threshold: float) -> int:
+        """Matched pairs within ``threshold`` (distance ≤ t, or IoU ≥ t)."""
+        if self.higher_is_better:
+            return int(np.count_nonzero(self.values >= threshold))
+        return int(np.count_nonzero(self.values <= threshold))
+
+    def f1(self, threshold: float) -> float:
+        """F1 at one threshold (see :func:`f1_score`)."""
+        return f1_score(self.tp(threshold), self.n_pred, self.n_gt)
+
+    def f1_curve(self, thresholds: np.ndarray) -> np.ndarray:
+        """F1 at each threshold, vectorized."""
+        t = np.asarray(thresholds, dtype=float)
+        if self.higher_is_better:
+            tp = (self.values[None, :] >= t[:, None]).sum(axis=1)
+        else:
+            tp = (self.values[None, :] <= t[:, None]).sum(axis=1)
+        total = self.n_pred + self.n_gt
+        return np.ones(len(t)) if total == 0 else 2.0 * tp / total
+
+
+def canonical_order(keys: np.ndarray) -> np.ndarray:
+    """The lexicographic order of rows of ``keys`` (N, F).
+
+    Matching is done on canonically ordered entities, so that ties in the assignment are broken
+    the same way whatever order a file lists its entities in.
+
+    >>> import numpy as np
+    >>> canonical_order(np.array([[1.0, 0.0], [0.0, 5.0], [0.0, 2.0]])).tolist()
+    [2, 1, 0]
+    """
+    keys = np.asarray(keys, dtype=float).reshape(len(keys), -1)
+    return np.lexsort(keys.T[::-1]) if keys.size else np.arange(len(keys))
+
+
+def match(
+    scores: np.ndarray,
+    n_pred: int,
+    n_gt: int,
+    *,
+    higher_is_better: bool = False,
+    pred_order: np.ndarray | None = None,
+    gt_order: np.ndarray | None = None,
+) -> ClassMatch:
+    """Hungarian matching on a (n_pred, n_gt) matrix of distances (or IoUs, maximized).
+
+    With ``pred_order`` / ``gt_order`` (see :func:`canonical_order`) the assignment is solved on
+    the reordered matrix; ``pairs`` always index the original rows and columns.
+
+    >>> import numpy as np
+    >>> match(np.array([[0.2, 0.9]]), 1, 2, higher_is_better=True).pairs
+    ((0, 1),)
+    """
+    if n_pred == 0 or n_gt == 0:
+        return ClassMatch(n_pred, n_gt, np.zeros(0), (), higher_is_better)
+    # Non-finite entries would make the assignment infeasible; they never win a match.
+    s = np.nan_to_num(np.asarray(scores, dtype=float), nan=0.0 if higher_is_better else 1e12, posinf=1e12)
+    po = np.arange(n_pred) if pred_order is None else np.asarray(pred_order)
+    go = np.arange(n_gt) if gt_order is None else np.asarray(gt_order)
+    r, c = linear_sum_assignment(s[np.ix_(po, go)], maximize=higher_is_better)
+    rows, cols = po[r], go[c]
+    return ClassMatch(
+        n_pred, n_gt, s[rows, cols], tuple(zip(rows.tolist(), cols.tolist(), strict=True)), higher_is_better
+    )

@@ -1,0 +1,310 @@
+"""Pictures of scenes for people: floor plans and 3D views (matplotlib, Agg backend).
+
+The floor plan draws what the compiler would build, seen from above: walls
+filled, openings cut, doors with their leaf and swing arc, windows as a double
+line, object boxes outlined and labelled by class, the footprint of any other
+command's parts (pillars, curved walls, object parts), a scale bar and a
+legend. ``compare`` overlays a second scene in another colour (ground truth vs
+prediction); ``points`` overlays a point cloud.
+
+>>> import tempfile, pathlib
+>>> from sslang import load_language
+>>> scene = load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
+...                              "b_z=0.0, height=2.5, thickness=0.0")
+>>> out = pathlib.Path(tempfile.mkdtemp()) / "plan.png"
+>>> render_plan(scene, out, title="one wall").stat().st_size > 1000
+True
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .errors import SslangError
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from .compiler import CompiledScene
+    from .scene import Scene
+
+__all__ = ["load_points", "plot_plan", "render_3d", "render_plan"]
+
+WALL_FILL = "#b8b8b0"
+WALL_EDGE = "#3a3a3a"
+DOOR = "#8c5a2b"
+WINDOW = "#2b7bb9"
+#: Colours of the first and second scene in comparisons (ground truth, prediction).
+COMPARE = ("#1f4e9c", "#d1392b")
+
+
+def _pyplot():  # noqa: ANN202
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _rgb(c: Sequence[int]) -> tuple[float, float, float]:
+    return (c[0] / 255, c[1] / 255, c[2] / 255)
+
+
+def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | None = None,
+              *, labels: bool = True) -> None:
+    """Draw the floor plan of ``scene`` on ``ax``.
+
+    With ``color`` everything is drawn in that one colour (for overlays) and
+    ``label`` names the scene in the legend; without, walls are grey, doors
+    brown, windows blue and boxes coloured by class. ``labels`` writes class
+    names at box centres.
+    """
+    from matplotlib.patches import Arc, Polygon
+
+    from .compiler import CompileOptions, Context, class_color, geometry_table
+
+    table = geometry_table(scene.language)
+    ctx = Context(scene, CompileOptions(door_leaves=False, window_panes=False))
+    mono = color is not None
+    wall_fill = color if mono else WALL_FILL
+    wall_alpha = 0.35 if mono else 1.0
+    edge = color if mono else WALL_EDGE
+    z_wall, z_open, z_obj = 2, 3, 4
+    cut_regions = []
+    first_wall = True
+    for e in scene:
+        fn = table[e.command]
+        parts = list(_as_list(fn(e, ctx))) if fn is not None else []
+        parts = [p for p in parts if not p.problem()]
+        if e.command in ("make_door", "make_window"):
+            for p in parts:
+                if p.role == "cut":
+                    cut_regions.append((e, p))
+            continue
+        for p in parts:
+            if e.command == "make_bbox" or (p.role == "into" and p.targets[0][0] == "make_bbox"):
+                cls = str(e.get("class", ""))
+                host = ctx.entity("make_bbox", p.targets[0][1]) if p.role == "into" else e
+                c = color if mono else _rgb(class_color(str(host["class"]) if host is not None else cls))
+                fp = p.footprint()
+                ax.add_patch(Polygon(fp, closed=True, fill=not mono, facecolor=(*_rgb_any(c), 0.25),
+                                     edgecolor=c, lw=1.0, zorder=z_obj))
+                if labels and e.command == "make_bbox":
+                    ax.text(float(e["position_x"]), float(e["position_y"]), cls.replace("_", " "), fontsize=6,
+                            ha="center", va="center", color="black" if not mono else color, zorder=z_obj + 2,
+                            clip_on=True)
+            else:
+                fp = p.footprint()
+                kw = {"label": (label or "walls") if first_wall else None}
+                first_wall = False
+                ax.add_patch(Polygon(fp, closed=True, facecolor=wall_fill, alpha=wall_alpha, edgecolor=edge,
+                                     lw=0.8, zorder=z_wall, **kw))
+    for e, p in cut_regions:
+        w, t = p.size[0], p.size[1] - 2 * ctx.options.cutter_margin
+        r = np.asarray(p.rotation)
+        u, n = r[:2, 0], r[:2, 1]
+        c = np.asarray(p.center[:2])
+        quad = np.array([c - u * w / 2 - n * t / 2, c + u * w / 2 - n * t / 2, c + u * w / 2 + n * t / 2,
+                         c - u * w / 2 + n * t / 2])
+        ax.add_patch(Polygon(quad, closed=True, facecolor="white", edgecolor="none", zorder=z_open))
+        if e.command == "make_window":
+            for off in (-t / 4, t / 4):
+                a, b = c - u * w / 2 + n * off, c + u * w / 2 + n * off
+                ax.plot([a[0], b[0]], [a[1], b[1]], color=color or WINDOW, lw=1.2, zorder=z_open + 1)
+    # Doors: the leaf at its open angle (90° when the scene has no door states) and the swing arc.
+    seen_doors = set()
+    for e, p in cut_regions:
+        if e.command != "make_door" or id(e) in seen_doors:
+            continue
+        seen_doors.add(id(e))
+        host = ctx.entity("make_wall", int(e["wall0_id"]))
+        if host is None:
+            continue
+        w = float(e["width"])
+        f = ctx.wall_frame(host)
+        room = ctx.room_side(host)
+        hinge = str(e.get("hinge_side", "left"))
+        direction = str(e.get("open_direction", "in"))
+        angle = float(e.get("open_degree", 0.0)) or math.pi / 2
+        outward = -room
+        left = np.array([-outward[1], outward[0]])
+        side = left if hinge == "left" else -left
+        swing = room if direction == "in" else -room
+        centre = np.array([e["position_x"], e["position_y"]], dtype=float)
+        centre = f.a + f.u * float(np.dot(centre - f.a, f.u)) + f.n * float(np.dot(centre - f.a, f.n))
+        hinge_pt = centre + side * w / 2
+        closed = -side
+        leaf = closed * math.cos(angle) + swing * math.sin(angle)
+        tip = hinge_pt + leaf * w
+        dc = color or DOOR
+        ax.plot([hinge_pt[0], tip[0]], [hinge_pt[1], tip[1]], color=dc, lw=1.6, zorder=z_open + 1)
+        a0 = math.degrees(math.atan2(closed[1], closed[0]))
+        a1 = math.degrees(math.atan2(leaf[1], leaf[0]))
+        lo, hi = (a0, a1) if (a1 - a0) % 360 <= 180 else (a1, a0)
+        ax.add_patch(Arc(hinge_pt, 2 * w, 2 * w, theta1=lo, theta2=hi, color=dc, lw=0.8, ls="--",
+                         zorder=z_open + 1))
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+
+
+def _rgb_any(c: object) -> tuple[float, float, float]:
+    from matplotlib.colors import to_rgb
+
+    return to_rgb(c)  # type: ignore[arg-type]
+
+
+def _as_list(got: object) -> list:
+    if got is None:
+        return []
+    from .geometry import Part
+
+    return [got] if isinstance(got, Part) else list(got)  # type: ignore[arg-type]
+
+
+def load_points(path: str | Path) -> np.ndarray:
+    """A point cloud as an (N, 3) float array: PLY, XYZ (text), NPZ, or CSV / CSV.GZ with
+    ``px_world, py_world, pz_world`` columns (ASE's semidense points).
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "c.csv"
+    >>> _ = p.write_text("uid,px_world,py_world,pz_world\\n1,0.5,1.0,2.0\\n")
+    >>> load_points(p).tolist()
+    [[0.5, 1.0, 2.0]]
+    """
+    path = Path(path)
+    name = path.name.lower()
+    try:
+        if name.endswith(".ply"):
+            import trimesh
+
+            pts = np.asarray(trimesh.load(path, process=False).vertices)
+        elif name.endswith(".npz"):
+            with np.load(path) as z:
+                key = next((k for k in ("points", "xyz", "pts") if k in z), None) or next(
+                    k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3)
+                pts = np.asarray(z[key])[:, :3]
+        elif name.endswith((".csv", ".csv.gz")):
+            opener = gzip.open if name.endswith(".gz") else open
+            with opener(path, "rt", encoding="utf-8") as fh:  # type: ignore[operator]
+                header = fh.readline().strip().split(",")
+                cols = [header.index(c) for c in ("px_world", "py_world", "pz_world")]
+                pts = np.loadtxt(fh, delimiter=",", usecols=cols, ndmin=2)
+        else:
+            pts = np.loadtxt(path, ndmin=2)[:, :3]
+    except (OSError, ValueError, StopIteration, KeyError) as e:
+        raise SslangError(f"{path}: cannot read a point cloud ({e})") from e
+    return np.asarray(pts, dtype=float).reshape(-1, 3)
+
+
+def _scale_bar(ax: Axes) -> None:
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    span = x1 - x0
+    length = next((s for s in (0.5, 1, 2, 5, 10, 20) if s >= span / 8), 50)
+    bx, by = x0 + span * 0.04, y0 + (y1 - y0) * 0.04
+    ax.plot([bx, bx + length], [by, by], color="black", lw=3, solid_capstyle="butt", zorder=10)
+    ax.text(bx + length / 2, by + (y1 - y0) * 0.012, f"{length:g} m", ha="center", va="bottom", fontsize=8,
+            zorder=10)
+
+
+def render_plan(scene: Scene, out_path: str | Path, compare: Scene | None = None, points: object = None,
+                title: str | None = None, *, names: tuple[str, str] = ("ground truth", "prediction"),
+                dpi: int = 150) -> Path:
+    """Write a floor-plan PNG of ``scene`` to ``out_path``; returns the path.
+
+    ``compare``: a second scene drawn over the first in a second colour, the
+    legend naming them ``names``. ``points``: an (N, 3) array or a file for
+    :func:`load_points`, drawn under the plan.
+    """
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 9))
+    if points is not None:
+        pts = points if isinstance(points, np.ndarray) else load_points(points)  # type: ignore[arg-type]
+        if len(pts) > 200_000:
+            pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c="#7a7a7a", alpha=0.35, linewidths=0, zorder=1,
+                   rasterized=True)
+    handles = []
+    if compare is None:
+        plot_plan(ax, scene)
+        handles += [Patch(facecolor=WALL_FILL, edgecolor=WALL_EDGE, label="wall"),
+                    Line2D([], [], color=DOOR, label="door"), Line2D([], [], color=WINDOW, label="window")]
+        from .compiler import class_color
+
+        classes = sorted({str(e["class"]) for e in scene.of("make_bbox")})
+        handles += [Patch(facecolor=(*_rgb(class_color(c)), 0.25), edgecolor=_rgb(class_color(c)),
+                          label=c.replace("_", " ")) for c in classes]
+    else:
+        plot_plan(ax, scene, color=COMPARE[0], label=names[0], labels=False)
+        plot_plan(ax, compare, color=COMPARE[1], label=names[1], labels=False)
+        handles += [Patch(facecolor=c, alpha=0.5, edgecolor=c, label=n) for c, n in zip(COMPARE, names, strict=True)]
+    if points is not None:
+        handles.append(Line2D([], [], marker=".", ls="", color="#7a7a7a", label="points"))
+    ax.margins(0.06)
+    ax.autoscale_view()
+    _scale_bar(ax)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.set_title(title or Path(scene.filename).name)
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    fig.tight_layout()
+    out = Path(out_path)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def render_3d(model: CompiledScene, out_path: str | Path, title: str | None = None, *, dpi: int = 150,
+              elev: float = 35.0, azim: float = -60.0) -> Path:
+    """Write a shaded 3D view of a compiled scene (matplotlib: painter's-algorithm artefacts possible)."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    plt = _pyplot()
+    fig = plt.figure(figsize=(9, 8))
+    ax = fig.add_subplot(projection="3d")
+    light = np.array([0.3, -0.5, 0.8])
+    light /= np.linalg.norm(light)
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for node in model.nodes.values():
+        tris = node.vertices[node.faces]
+        if len(tris) == 0:
+            continue
+        normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = normals / np.where(norm > 0, norm, 1)
+        shade = 0.55 + 0.45 * np.clip(normals @ light, 0, 1)
+        base = np.asarray(node.color[:3]) / 255
+        alpha = node.color[3] / 255
+        colors = np.c_[np.clip(base[None] * shade[:, None], 0, 1), np.full(len(tris), alpha)]
+        ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolors="none"))
+        lo = np.minimum(lo, node.vertices.min(axis=0))
+        hi = np.maximum(hi, node.vertices.max(axis=0))
+    if np.all(np.isfinite(lo)):
+        c = (lo + hi) / 2
+        r = float(max(hi - lo)) / 2 or 1.0
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(max(lo[2], c[2] - r), max(lo[2], c[2] - r) + 2 * r)
+        ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(title or Path(model.source.filename).name)
+    fig.tight_layout()
+    out = Path(out_path)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
