@@ -10,14 +10,14 @@ from sslang.geometry import Part, prism
 SAMPLES = 48
 
 
-def centreline(e, samples: int = SAMPLES) -> np.ndarray:  # noqa: ANN001
+def centreline(e, samples: int = SAMPLES) -> np.ndarray:
     """Points of the Bezier centreline, (samples, 2)."""
     p = np.array([[e["a_x"], e["a_y"]], [e["c1_x"], e["c1_y"]], [e["c2_x"], e["c2_y"]], [e["b_x"], e["b_y"]]])
     t = np.linspace(0.0, 1.0, samples)[:, None]
     return (1 - t) ** 3 * p[0] + 3 * (1 - t) ** 2 * t * p[1] + 3 * (1 - t) * t**2 * p[2] + t**3 * p[3]
 
 
-def curved_wall(e, ctx) -> Part | None:  # noqa: ANN001
+def curved_wall(e, ctx) -> Part | None:
     pts = centreline(e)
     seg = np.diff(pts, axis=0)
     if float(np.sum(np.hypot(seg[:, 0], seg[:, 1]))) < 1e-3:

@@ -6,7 +6,7 @@ from sslang.architecture import door_with_state
 from sslang.geometry import Part
 
 
-def door(e, ctx) -> list[Part]:  # noqa: ANN001
+def door(e, ctx) -> list[Part]:
     return door_with_state(e, ctx, e["open_degree"], e["hinge_side"], e["open_direction"])
 
 

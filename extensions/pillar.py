@@ -5,7 +5,7 @@ from __future__ import annotations
 from sslang.geometry import Part, box, cylinder
 
 
-def pillar(e, ctx) -> Part:  # noqa: ANN001, ARG001
+def pillar(e, ctx) -> Part:
     w, h = e["width"], e["height"]
     c = (e["position_x"], e["position_y"], e["position_z"] + h / 2)
     return cylinder(c, w / 2, h) if e["shape"] == "round" else box(c, (w, w, h))

@@ -8,7 +8,7 @@ from __future__ import annotations
 from sslang.geometry import Part, box, cylinder, euler_matrix
 
 
-def prim(e, ctx) -> Part | None:  # noqa: ANN001
+def prim(e, ctx) -> Part | None:
     c = (e["center_x"], e["center_y"], e["center_z"])
     r = euler_matrix(e["angle_x"], e["angle_y"], e["angle_z"])
     sx, sy, sz = e["scale_x"], e["scale_y"], e["scale_z"]

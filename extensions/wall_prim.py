@@ -5,7 +5,7 @@ from __future__ import annotations
 from sslang.geometry import Part, box
 
 
-def wall_prim(e, ctx) -> Part:  # noqa: ANN001, ARG001
+def wall_prim(e, ctx) -> Part:
     c = (e["pos_x"], e["pos_y"], e["pos_z"])
     return box(c, (e["size_x"], e["size_y"], e["size_z"])).into("make_wall", e["wall_id"])
 

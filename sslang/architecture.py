@@ -36,6 +36,9 @@ OFF_WALL = 0.3
 def wall(e: Entity, ctx: Context) -> list[Part]:
     """A box on the floor line a→b; ends that meet another wall grow by thickness/2 so corners close."""
     f = ctx.wall_frame(e)
+    if not all(math.isfinite(x) for x in (*f.a, *f.b, f.z0, f.height, f.thickness)):
+        ctx.warn(e, "a coordinate is not a finite number; skipped")
+        return []
     if not f.length > MIN_WALL:
         ctx.warn(e, f"zero-length wall ({f.length:.3g} m); skipped", "b_x")
         return []
@@ -51,8 +54,9 @@ def wall(e: Entity, ctx: Context) -> list[Part]:
     u = (b - a) / f.length
     start, end = a - u * ext_a, b + u * ext_b
     mid = (start + end) / 2
-    return [box((mid[0], mid[1], f.z0 + f.height / 2), (f.length + ext_a + ext_b, f.thickness, f.height),
-                frame_matrix(u))]
+    return [
+        box((mid[0], mid[1], f.z0 + f.height / 2), (f.length + ext_a + ext_b, f.thickness, f.height), frame_matrix(u))
+    ]
 
 
 def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None]:
@@ -101,12 +105,22 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
         if top >= f.z0 + f.height - 0.01:
             top = f.z0 + f.height + margin
         c = f.a + f.u * s
-        cutters.append(box((c[0], c[1], (bot + top) / 2), (w, f.thickness + 2 * margin, top - bot),
-                           frame_matrix(f.u)).cut_from("make_wall", wid))
+        cutters.append(
+            box((c[0], c[1], (bot + top) / 2), (w, f.thickness + 2 * margin, top - bot), frame_matrix(f.u)).cut_from(
+                "make_wall", wid
+            )
+        )
     if frame is None:
         return cutters, None
-    info = {"center": p, "u": frame.u, "n": frame.n, "width": w, "z0": zc - h / 2, "z1": zc + h / 2,
-            "wall": ctx.entity("make_wall", ids[0])}
+    info = {
+        "center": p,
+        "u": frame.u,
+        "n": frame.n,
+        "width": w,
+        "z0": zc - h / 2,
+        "z1": zc + h / 2,
+        "wall": ctx.entity("make_wall", ids[0]),
+    }
     return cutters, info
 
 
@@ -124,7 +138,7 @@ def door_leaf(e: Entity, ctx: Context, info: dict, angle: float, hinge: str, dir
     """
     t = ctx.options.leaf_thickness
     gap = 0.005  # m between the leaf and the jambs, so the two never share a face
-    c, u = np.asarray(info["center"]), np.asarray(info["u"])
+    c = np.asarray(info["center"])
     room = ctx.room_side(info["wall"]) if info["wall"] is not None else np.asarray(info["n"])
     outward = -room
     left = np.array([-outward[1], outward[0]])  # facing outward from inside, left is +90°
@@ -178,8 +192,9 @@ def bbox(e: Entity, ctx: Context) -> list[Part]:
     return wire_box(c, size, r, min(ctx.options.wire_width, min(size) / 3))
 
 
-def wire_box(center: tuple[float, float, float], size: tuple[float, float, float], rotation: object,
-             bar: float) -> list[Part]:
+def wire_box(
+    center: tuple[float, float, float], size: tuple[float, float, float], rotation: object, bar: float
+) -> list[Part]:
     """The twelve edges of a box as bars of square section ``bar`` (overlapping at the corners)."""
     rm = np.asarray(rotation, dtype=float)
     c = np.asarray(center)

@@ -49,7 +49,7 @@ class _Group(click.Group):
             # A missing optional dependency is a clear message, not a traceback.
             raise click.UsageError(f"'sslang {name}' needs {e.name}: pip install 'sslang[{name}]'") from None
 
-    def resolve_command(self, ctx: click.Context, args: list[str]):  # noqa: ANN201
+    def resolve_command(self, ctx: click.Context, args: list[str]):
         try:
             return super().resolve_command(ctx, args)
         except click.UsageError:
@@ -59,7 +59,7 @@ class _Group(click.Group):
             raise click.UsageError(f"no such command '{args[0]}'" + (f"; {hint}" if hint else "")) from None
 
 
-def ext_option(f):  # noqa: ANN001, ANN201
+def ext_option(f):
     """``--ext NAME`` (repeatable): an extension name, entry point or ``.lark`` path."""
     return click.option(
         "--ext",
@@ -98,7 +98,7 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
     return out
 
 
-def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False):  # noqa: ANN201
+def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False):
     """Read a scene file, or print its diagnostics and exit 1."""
     try:
         if str(path) == "-":
@@ -205,18 +205,42 @@ def _origin(value: str | None) -> tuple[float, float, float] | None:
 
 @main.command()
 @click.argument("path", metavar="FILE|DIR")
-@click.option("--profile", type=click.Choice(["native", "ase"]), default="native", show_default=True,
-              help="native: sslang's tokens; ase: bit-exact with Meta's released tokenizer.")
-@click.option("--origin", help="X,Y,Z subtracted from coordinates before quantizing (ase: the point cloud's "
-                               "minimum corner). Default: native 0,0,0; ase the scene's own minimum corner.")
-@click.option("--json", "as_json", is_flag=True, help="Print {\"tokens\": [...], \"slots\": [...]} (one file).")
+@click.option(
+    "--profile",
+    type=click.Choice(["native", "ase"]),
+    default="native",
+    show_default=True,
+    help="native: sslang's tokens; ase: bit-exact with Meta's released tokenizer.",
+)
+@click.option(
+    "--origin",
+    help="X,Y,Z subtracted from coordinates before quantizing (ase: the point cloud's "
+    "minimum corner). Default: native 0,0,0; ase the scene's own minimum corner.",
+)
+@click.option("--json", "as_json", is_flag=True, help='Print {"tokens": [...], "slots": [...]} (one file).')
 @click.option("-o", "--output", type=click.Path(dir_okay=False), help="Corpus .npz (when FILE is a folder).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes for a corpus.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--skip-invalid", is_flag=True, help="Corpus: leave out invalid scenes (listed) instead of failing.")
 @ext_option
-def tokenize(path: str, profile: str, origin: str | None, as_json: bool, output: str | None, workers: int,
-             force: bool, exts: tuple[str, ...]) -> None:
-    """Tokenize a scene (tokens + slots), or a folder of scenes into a corpus .npz."""
+def tokenize(
+    path: str,
+    profile: str,
+    origin: str | None,
+    as_json: bool,
+    output: str | None,
+    workers: int,
+    force: bool,
+    skip_invalid: bool,
+    exts: tuple[str, ...],
+) -> None:
+    """Tokenize a scene (tokens + slots), or a folder of scenes into a corpus .npz.
+
+    \b
+    sslang tokenize scene.ssl --json                 {"tokens": [...], "slots": [...]}
+    sslang tokenize scene.ssl --profile ase --origin -2.6,-3.3,0 --json
+    sslang tokenize scenes/ -o corpus.npz --workers 2
+    """
     lang = language_of(exts)
     tok = lang.tokenizer(profile)
     if Path(path).is_dir():
@@ -227,11 +251,20 @@ def tokenize(path: str, profile: str, origin: str | None, as_json: bool, output:
         if Path(output).exists() and not force:
             fail(f"{output} exists; use --force to overwrite it")
         try:
-            summary = build_corpus(lang, profile, Path(path), Path(output), workers=workers,
-                                   origin=_origin(origin))
+            summary = build_corpus(
+                lang,
+                profile,
+                Path(path),
+                Path(output),
+                workers=workers,
+                origin=_origin(origin),
+                skip_invalid=skip_invalid,
+            )
         except SslangError as e:
             fail(str(e))
-        click.echo(summary, err=True)
+        click.echo(str(summary), err=True)
+        for name in summary.skipped:
+            click.echo(f"skipped: {name}", err=True)
         return
     scene = read_or_exit(lang, path)
     try:
@@ -239,8 +272,12 @@ def tokenize(path: str, profile: str, origin: str | None, as_json: bool, output:
     except SslangError as e:
         fail(f"{path}: {e}")
     if as_json or output is None:
-        payload = {"profile": profile, "language": lang.hash, "tokens": seq.tokens.tolist(),
-                   "slots": seq.slots.tolist()}
+        payload = {
+            "profile": profile,
+            "language": lang.hash,
+            "tokens": seq.tokens.tolist(),
+            "slots": seq.slots.tolist(),
+        }
         if seq.origin is not None:
             payload["origin"] = list(seq.origin)
         click.echo(json.dumps(payload) if as_json else " ".join(map(str, seq.tokens.tolist())))
@@ -254,8 +291,12 @@ def tokenize(path: str, profile: str, origin: str | None, as_json: bool, output:
 
 @main.command()
 @click.argument("path", metavar="JSON", default="-")
-@click.option("--profile", type=click.Choice(["native", "ase"]), default=None,
-              help="Default: the profile recorded in the JSON, else native.")
+@click.option(
+    "--profile",
+    type=click.Choice(["native", "ase"]),
+    default=None,
+    help="Default: the profile recorded in the JSON, else native.",
+)
 @click.option("--origin", help="X,Y,Z added back to coordinates (default: recorded in the JSON).")
 @ext_option
 def detokenize(path: str, profile: str | None, origin: str | None, exts: tuple[str, ...]) -> None:
@@ -266,14 +307,16 @@ def detokenize(path: str, profile: str | None, origin: str | None, exts: tuple[s
         payload = json.loads(raw)
         tokens = payload["tokens"] if isinstance(payload, dict) else payload
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        fail(f"{path}: expected JSON with a \"tokens\" list ({e})")
+        fail(f'{path}: expected JSON with a "tokens" list ({e})')
     prof = profile or (payload.get("profile") if isinstance(payload, dict) else None) or "native"
     orig = _origin(origin)
     if orig is None and isinstance(payload, dict) and payload.get("origin") is not None:
         orig = tuple(payload["origin"])
     if isinstance(payload, dict) and payload.get("language") not in (None, lang.hash):
-        fail(f"{path}: tokens were made with another language ({payload['language'][:12]}); "
-             f"this one is {lang.hash[:12]} (check --ext)")
+        fail(
+            f"{path}: tokens were made with another language ({payload['language'][:12]}); "
+            f"this one is {lang.hash[:12]} (check --ext)"
+        )
     try:
         scene = lang.tokenizer(prof).detokenize(tokens, origin=orig)
     except SslangError as e:

@@ -12,17 +12,23 @@ from .errors import SceneError, SslangError
 __all__ = ["compile_command", "render_command"]
 
 
-def _options(thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool):  # noqa: ANN202
+def _options(thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool):
     from .compiler import CompileOptions
 
     try:
-        return CompileOptions(default_thickness=thickness, door_leaves=not no_leaves, window_panes=not no_panes,
-                              bbox_style=bboxes, slabs=slabs, strict=strict)
+        return CompileOptions(
+            default_thickness=thickness,
+            door_leaves=not no_leaves,
+            window_panes=not no_panes,
+            bbox_style=bboxes,
+            slabs=slabs,
+            strict=strict,
+        )
     except SslangError as e:
         raise click.BadParameter(str(e)) from None
 
 
-def _compile(scene, options):  # noqa: ANN001, ANN202
+def _compile(scene, options):
     from .compiler import compile_scene
 
     try:
@@ -46,18 +52,28 @@ def _guard_output(src: str, out: Path, force: bool) -> None:
 
 
 _compile_opts = [
-    click.option("--thickness", type=float, default=0.1, show_default=True,
-                 help="Thickness (m) of walls written with thickness 0 (unspecified, as in ASE)."),
+    click.option(
+        "--thickness",
+        type=float,
+        default=0.1,
+        show_default=True,
+        help="Thickness (m) of walls written with thickness 0 (unspecified, as in ASE).",
+    ),
     click.option("--no-leaves", is_flag=True, help="Leave door openings empty."),
     click.option("--no-panes", is_flag=True, help="Leave window openings empty."),
-    click.option("--bboxes", type=click.Choice(["solid", "wireframe", "none"]), default="solid", show_default=True,
-                 help="How object boxes are built."),
+    click.option(
+        "--bboxes",
+        type=click.Choice(["solid", "wireframe", "none"]),
+        default="solid",
+        show_default=True,
+        help="How object boxes are built.",
+    ),
     click.option("--slabs", is_flag=True, help="Add floor and ceiling slabs under closed wall loops."),
     click.option("--strict", is_flag=True, help="Fail on degenerate entities instead of warning."),
 ]
 
 
-def _with_compile_opts(f):  # noqa: ANN001, ANN202
+def _with_compile_opts(f):
     for opt in reversed(_compile_opts):
         f = opt(f)
     return f
@@ -65,13 +81,28 @@ def _with_compile_opts(f):  # noqa: ANN001, ANN202
 
 @click.command("compile")
 @click.argument("path", metavar="FILE")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="Output file: .glb, .obj, .ply, .stl, .step (sslang[cad]) or .ifc (sslang[bim]).")
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Output file: .glb, .obj, .ply, .stl, .step (sslang[cad]) or .ifc (sslang[bim]).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @_with_compile_opts
 @ext_option
-def compile_command(path: str, output: str, force: bool, thickness: float, no_leaves: bool, no_panes: bool,
-                    bboxes: str, slabs: bool, strict: bool, exts: tuple[str, ...]) -> None:
+def compile_command(
+    path: str,
+    output: str,
+    force: bool,
+    thickness: float,
+    no_leaves: bool,
+    no_panes: bool,
+    bboxes: str,
+    slabs: bool,
+    strict: bool,
+    exts: tuple[str, ...],
+) -> None:
     """Compile a scene into watertight meshes (one named node per entity).
 
     \b
@@ -84,11 +115,12 @@ def compile_command(path: str, output: str, force: bool, thickness: float, no_le
     from .export import FORMATS, export
 
     out = Path(output)
+    _guard_output(path, out, force)
     kind = {"stp": "step", "gltf": "glb"}.get(out.suffix.lower().lstrip("."), out.suffix.lower().lstrip("."))
     if kind not in FORMATS:
-        raise click.BadParameter(f"unknown output type '{out.suffix}' (use {', '.join('.' + k for k in FORMATS)})",
-                                 param_hint="-o")
-    _guard_output(path, out, force)
+        raise click.BadParameter(
+            f"unknown output type '{out.suffix}' (use {', '.join('.' + k for k in FORMATS)})", param_hint="-o"
+        )
     lang = language_of(exts)
     scene = read_or_exit(lang, path)
     for w in scene.warnings:
@@ -109,17 +141,37 @@ def compile_command(path: str, output: str, force: bool, thickness: float, no_le
 @click.argument("path", metavar="FILE")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Picture file (.png, .svg, .pdf).")
 @click.option("--view", type=click.Choice(["plan", "3d"]), default="plan", show_default=True)
-@click.option("--points", "cloud", type=click.Path(exists=True, dir_okay=False),
-              help="Overlay a point cloud (PLY, XYZ, NPZ, CSV[.gz] with px_world,py_world,pz_world).")
-@click.option("--compare", type=click.Path(exists=True, dir_okay=False),
-              help="Overlay a second scene (FILE in blue as ground truth, this one in red).")
+@click.option(
+    "--points",
+    "cloud",
+    type=click.Path(exists=True, dir_okay=False),
+    help="Overlay a point cloud (PLY, XYZ, NPZ, CSV[.gz] with px_world,py_world,pz_world).",
+)
+@click.option(
+    "--compare",
+    type=click.Path(exists=True, dir_okay=False),
+    help="Overlay a second scene (FILE in blue as ground truth, this one in red).",
+)
 @click.option("--title", help="Title (default: the file name).")
 @click.option("--force", is_flag=True, help="Overwrite an existing picture.")
 @_with_compile_opts
 @ext_option
-def render_command(path: str, output: str, view: str, cloud: str | None, compare: str | None, title: str | None,
-                   force: bool, thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool,
-                   strict: bool, exts: tuple[str, ...]) -> None:
+def render_command(
+    path: str,
+    output: str,
+    view: str,
+    cloud: str | None,
+    compare: str | None,
+    title: str | None,
+    force: bool,
+    thickness: float,
+    no_leaves: bool,
+    no_panes: bool,
+    bboxes: str,
+    slabs: bool,
+    strict: bool,
+    exts: tuple[str, ...],
+) -> None:
     """Draw a scene: a floor plan (default) or a 3D view.
 
     \b

@@ -212,10 +212,12 @@ class Context:
         return WallFrame(a, b, u, n, length, z0, float(wall["height"]), self.thickness(wall))
 
     def joint_count(self, x: float, y: float) -> int:
-        """How many straight walls end at (x, y) (within 1 mm)."""
+        """How many walls (entities with a_x, a_y, b_x, b_y) end at (x, y) (within 1 mm)."""
         if self._joints is None:
             self._joints = {}
-            for w in self.scene.of("make_wall"):
+            for w in self.scene:
+                if w.decl.param("b_y") is None or w.decl.param("a_x") is None:
+                    continue
                 for k in ("a", "b"):
                     p = _key(w[f"{k}_x"], w[f"{k}_y"])
                     self._joints[p] = self._joints.get(p, 0) + 1
@@ -250,6 +252,8 @@ class Context:
 
 
 def _key(x: object, y: object) -> tuple[float, float]:
+    if not _finite(x, y):  # type: ignore[arg-type]
+        return (math.inf, math.inf)
     return (round(float(x) * 1000) / 1000, round(float(y) * 1000) / 1000)  # type: ignore[arg-type]
 
 
@@ -314,6 +318,9 @@ class Node:
     members: tuple[int, ...]  # indices of the entities unioned into this node (besides its own)
     volume: float
     genus: int
+    #: the parts it is made of, and those cut from it (for the B-rep and IFC routes)
+    solids: tuple[Part, ...] = ()
+    cutters: tuple[Part, ...] = ()
 
     @property
     def mesh(self) -> trimesh.Trimesh:
@@ -482,6 +489,8 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         extra = joined.get(h, [])
         if any(p.replace for _, p in extra):
             body = []
+        solid_parts = tuple(p for _, p in body + extra)
+        cut_parts = tuple(p for _, p in cuts.get(h, []))
         solids = [m for m in (prim(i, p) for i, p in body + extra) if m is not None]
         if not solids:
             continue
@@ -494,18 +503,35 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         if solid.is_empty():
             ctx.warn(entities[h], "its openings remove the whole solid; skipped")
             continue
-        verts, faces, face_entity, solid = mesh_arrays(solid, origin_of, h)
+        verts, faces, face_entity = mesh_arrays(solid, origin_of, h)
         e = entities[h]
         members = tuple(sorted({i for i, _ in extra} - {h}))
         nodes[labels[h]] = Node(
-            labels[h], e, verts, faces, face_entity, _color(e, colors), members, float(solid.volume()), solid.genus()
+            labels[h],
+            e,
+            verts,
+            faces,
+            face_entity,
+            _color(e, colors),
+            members,
+            float(solid.volume()),
+            solid.genus(),
+            solid_parts,
+            cut_parts,
         )
         forced[labels[h]] = solid
 
     if opts.slabs:
         _slabs(ctx, nodes, entities)
 
-    # 5. nothing unchecked is handed out
+    # 5. nothing unchecked is handed out: slivers are repaired, anything else is a bug
+    for name in check_watertight({n: (node.vertices, node.faces) for n, node in nodes.items()}):
+        node = nodes[name]
+        if name not in forced:
+            continue
+        node.vertices, node.faces, node.face_entity, forced[name] = repair_slivers(
+            forced[name], node.vertices, node.faces, node.face_entity
+        )
     bad = check_watertight({n: (node.vertices, node.faces) for n, node in nodes.items()})
     if bad:
         raise SslangError("not watertight after compiling (a bug; please report the scene): " + ", ".join(bad))
@@ -516,12 +542,7 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
 
 
 def mesh_arrays(solid: Manifold, origin_of: Mapping[int, int], default: int) -> tuple:
-    """(vertices, faces, face entity, solid) of a forced solid, labelled by the runs' original ids.
-
-    When near-coincident input left sliver triangles that a float32 reader would
-    collapse, the solid is simplified as one original (which forgets runs) and
-    each surviving triangle takes the label of the labelled triangle it came from.
-    """
+    """(vertices, faces, face entity) of a forced solid, each triangle labelled by its run's original id."""
     mesh = solid.to_mesh64()
     verts = np.asarray(mesh.vert_properties, dtype=float)[:, :3]
     faces = np.asarray(mesh.tri_verts, dtype=np.int64).reshape(-1, 3)
@@ -529,8 +550,16 @@ def mesh_arrays(solid: Manifold, origin_of: Mapping[int, int], default: int) -> 
     runs = list(mesh.run_index)
     for r, oid in enumerate(mesh.run_original_id):
         labels[runs[r] // 3 : runs[r + 1] // 3] = origin_of.get(int(oid), default)
-    if not check_watertight({"": (verts, faces)}):
-        return verts, faces, labels, solid
+    return verts, faces, labels
+
+
+def repair_slivers(solid: Manifold, verts: np.ndarray, faces: np.ndarray, labels: np.ndarray) -> tuple:
+    """Remove sliver triangles that a float32 reader would collapse; returns (vertices, faces, labels, solid).
+
+    Near-coincident input leaves edges down to 1e-9 m. The solid is simplified
+    as one original (which forgets its runs), and each surviving triangle takes
+    the label of the labelled triangle it came from (the nearest centroid).
+    """
     from scipy.spatial import cKDTree
 
     tree = cKDTree(verts[faces].mean(axis=1))
@@ -566,8 +595,17 @@ def _slabs(ctx: Context, nodes: dict[str, Node], entities: Sequence[Entity]) -> 
             verts = np.asarray(mesh.vert_properties, dtype=float)[:, :3]
             faces = np.asarray(mesh.tri_verts, dtype=np.int64).reshape(-1, 3)
             color = (190, 180, 160, 255) if name.startswith("floor") else (235, 235, 235, 255)
-            nodes[name] = Node(name, walls[0], verts, faces, np.full(len(faces), first), color,
-                               tuple(index[id(w)] for w in walls), float(m.volume()), m.genus())
+            nodes[name] = Node(
+                name,
+                walls[0],
+                verts,
+                faces,
+                np.full(len(faces), first),
+                color,
+                tuple(index[id(w)] for w in walls),
+                float(m.volume()),
+                m.genus(),
+            )
 
 
 def _color(e: Entity, colors: Mapping[str, tuple]) -> tuple[int, int, int, int]:
@@ -584,10 +622,26 @@ def _color(e: Entity, colors: Mapping[str, tuple]) -> tuple[int, int, int, int]:
 
 
 _PALETTE = [
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
-    (219, 219, 141), (158, 218, 229),
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+    (174, 199, 232),
+    (255, 187, 120),
+    (152, 223, 138),
+    (255, 152, 150),
+    (197, 176, 213),
+    (196, 156, 148),
+    (247, 182, 210),
+    (199, 199, 199),
+    (219, 219, 141),
+    (158, 218, 229),
 ]  # matplotlib's tab20
 
 
@@ -605,30 +659,45 @@ def check_watertight(meshes: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> lis
 
     Checks that every edge joins exactly two consistently oriented triangles and
     that no triangle collapses after merging (what OBJ/PLY/STL readers see).
+    All meshes are checked in one vectorised pass.
 
     >>> import trimesh
     >>> m = trimesh.creation.box()
     >>> check_watertight({"box": (m.vertices, m.faces), "open": (m.vertices, m.faces[:-1])})
     ['open']
     """
-    bad = []
-    for name, (v, f) in meshes.items():
+    names = list(meshes)
+    if not names:
+        return []
+    vs, fs, owner = [], [], []
+    off = 0
+    bad = np.zeros(len(names), dtype=bool)
+    for k, name in enumerate(names):
+        v, f = meshes[name]
         if len(f) == 0:
-            bad.append(name)
-            continue
-        _, inv = np.unique(np.asarray(v, dtype=np.float32), axis=0, return_inverse=True)
-        ff = inv.reshape(-1)[np.asarray(f)]
-        if np.any((ff[:, 0] == ff[:, 1]) | (ff[:, 1] == ff[:, 2]) | (ff[:, 0] == ff[:, 2])):
-            bad.append(name)
-            continue
+            bad[k] = True
+        v32 = np.asarray(v, dtype=np.float32).reshape(-1, 3) + np.float32(0.0)  # -0.0 merges with 0.0
+        vs.append(np.c_[v32, np.full(len(v32), k, dtype=np.float32)])
+        fs.append(np.asarray(f, dtype=np.int64).reshape(-1, 3) + off)
+        owner.append(np.full(len(fs[-1]), k))
+        off += len(v32)
+    verts = np.ascontiguousarray(np.concatenate(vs), dtype=np.float32)
+    faces = np.concatenate(fs)
+    own = np.concatenate(owner)
+    if len(faces):
+        _, inv = np.unique(verts.view(np.dtype((np.void, 16))).ravel(), return_inverse=True)
+        ff = inv.reshape(-1)[faces]
+        deg = (ff[:, 0] == ff[:, 1]) | (ff[:, 1] == ff[:, 2]) | (ff[:, 0] == ff[:, 2])
+        bad[own[deg]] = True
         directed = np.concatenate([ff[:, [0, 1]], ff[:, [1, 2]], ff[:, [2, 0]]])
+        edge_owner = np.tile(own, 3)
         n = int(inv.max()) + 1
         code = directed[:, 0] * n + directed[:, 1]
-        rev = directed[:, 1] * n + directed[:, 0]
-        u, counts = np.unique(code, return_counts=True)
-        if np.any(counts != 1) or not np.array_equal(u, np.unique(rev)):
-            bad.append(name)
-    return bad
+        u, idx, counts = np.unique(code, return_inverse=True, return_counts=True)
+        bad[edge_owner[counts[idx.reshape(-1)] != 1]] = True
+        paired = np.isin(directed[:, 1] * n + directed[:, 0], u)
+        bad[edge_owner[~paired]] = True
+    return [name for k, name in enumerate(names) if bad[k]]
 
 
 def _finite(*xs: float) -> bool:

@@ -50,6 +50,8 @@ TYPE_TEMPLATES = {
     "label": ("vocabulary",),
 }
 PARAM_TEMPLATES = {"arg": 2, "opt": 3}
+#: Rules that fix the file structure; extensions cannot change them.
+STRUCTURAL_RULES = frozenset({"start", "command", "arg", "opt", *TYPE_TEMPLATES})
 
 
 @dataclass(frozen=True)
@@ -172,7 +174,10 @@ class _Reader:
             except (GrammarError, UnexpectedInput, LarkError) as e:
                 line = getattr(e, "line", 1) or 1
                 msg = str(e).splitlines()[0]
-                self.error(frag, line, f"invalid grammar: {msg}")
+                lines = frag.text.splitlines()
+                src = lines[line - 1] if 0 < line <= len(lines) else ""
+                col = getattr(e, "column", 1) or 1
+                self.errors.append(Diagnostic(frag.name, line, col, f"invalid grammar: {msg}", src))
                 continue
             for stmt in tree.children:
                 self._statement(frag, stmt)
@@ -210,8 +215,21 @@ class _Reader:
             self.defs[name] = _Def(name, body, params, frag, line)
         elif old is None:
             self.error(frag, line, f"%{mode} of '{name}', which is not declared", name)
+        elif (
+            frag.extension
+            and not (mode == "extend" and name == "command")
+            and (mode == "extend" or name in STRUCTURAL_RULES or old.params)
+        ):
+            # Extensions add commands and types; the file structure is the base grammar's.
+            self.error(
+                frag,
+                line,
+                f"an extension may not %{mode} '{name}'",
+                name,
+                hint="extensions add commands (%extend command: make_x), add or override types, and override commands",
+            )
         elif mode == "override":
-            new = _Def(name, body, params, frag, line, old.extended + [frag.extension or frag.name])
+            new = _Def(name, body, params, frag, line, [*old.extended, frag.extension or frag.name])
             self.defs[name] = new
         else:  # extend: add alternatives
             old.tree = Tree("expansions", _alternatives(old.tree) + _alternatives(body))
@@ -334,14 +352,16 @@ class _Reader:
             first = forms[0]
             for p in forms[1:]:
                 if p.type != first.type or p.optional != first.optional:
-                    self.error(d.fragment, d.line, f"in {d.name}: aliases of '{first.key}' must have the same type", p.key)
+                    self.error(
+                        d.fragment, d.line, f"in {d.name}: aliases of '{first.key}' must have the same type", p.key
+                    )
                     return None
             return Param(first.key, first.type, first.default, first.optional, tuple(p.key for p in forms[1:]))
         if not (isinstance(item, Tree) and item.data == "template_usage"):
             self.error(
                 d.fragment,
                 d.line,
-                f"in {d.name}: each parameter must be written arg{{\"key\", type}} or opt{{\"key\", type, \"default\"}}",
+                f'in {d.name}: each parameter must be written arg{{"key", type}} or opt{{"key", type, "default"}}',
                 hint="positional values are not part of the language",
             )
             return None
@@ -372,7 +392,9 @@ class _Reader:
         except ValueError as e:
             problem = str(e)
         if problem:
-            self.error(d.fragment, d.line, f"in {d.name}: default of '{key}' is invalid: {problem}", f'"{default_text}"')
+            self.error(
+                d.fragment, d.line, f"in {d.name}: default of '{key}' is invalid: {problem}", f'"{default_text}"'
+            )
             return None
         return Param(key, vtype, default, optional=True)
 
@@ -422,14 +444,22 @@ class _Reader:
         else:
             result = None
         if result is None and not self.errors:
-            self.error(d.fragment, d.line, f"rule '{name}' (the type of '{key}' in {where.name}) is not a value type", name)
+            self.error(
+                d.fragment, d.line, f"rule '{name}' (the type of '{key}' in {where.name}) is not a value type", name
+            )
         if result is not None:
             self.types[name] = result
         return result
 
     def _template_type(self, tname: str, args: list, name: str, d: _Def, key: str) -> ValueType | None:
         if tname not in TYPE_TEMPLATES:
-            self.error(d.fragment, d.line, f"unknown type template '{tname}' for '{key}'", tname, suggest(tname, list(TYPE_TEMPLATES)))
+            self.error(
+                d.fragment,
+                d.line,
+                f"unknown type template '{tname}' for '{key}'",
+                tname,
+                suggest(tname, list(TYPE_TEMPLATES)),
+            )
             return None
         want = TYPE_TEMPLATES[tname]
         if len(args) != len(want):
@@ -513,14 +543,20 @@ def _literal(node: object) -> str | None:
 
 
 def _doc_above(text: str, line: int) -> str:
-    lines = text.splitlines()[: line - 1]
-    doc: list[str] = []
-    for src in reversed(lines):
-        s = src.strip()
-        if not s.startswith("//"):
-            break
-        doc.append(s[2:].strip())
-    return " ".join(reversed(doc))
+    """The comment block right above a rule, else the file's leading comment block."""
+    lines = text.splitlines()
+
+    def block(rows: list[str]) -> list[str]:
+        doc = []
+        for src in rows:
+            s = src.strip()
+            if not s.startswith("//"):
+                break
+            doc.append(s[2:].strip())
+        return doc
+
+    above = block(list(reversed(lines[: line - 1])))[::-1] or block(lines)
+    return " ".join(d for d in above if d)
 
 
 def read_declarations(fragments: Sequence[Fragment]) -> tuple[list[CommandDecl], dict[str, ValueType]]:
@@ -547,8 +583,17 @@ def _check_refs(r: _Reader, commands: list[CommandDecl]) -> None:
             if isinstance(p.type, Ref):
                 target = by_name.get(p.type.command)
                 if target is None:
-                    r.error(frag, c.line, f"'{p.key}' of {c.name} refers to unknown command '{p.type.command}'",
-                            p.type.command, suggest(p.type.command, list(by_name)))
+                    r.error(
+                        frag,
+                        c.line,
+                        f"'{p.key}' of {c.name} refers to unknown command '{p.type.command}'",
+                        p.type.command,
+                        suggest(p.type.command, list(by_name)),
+                    )
                 elif target.ident is None:
-                    r.error(frag, c.line, f"'{p.key}' of {c.name} refers to {target.name}, which has no ident parameter",
-                            p.type.command)
+                    r.error(
+                        frag,
+                        c.line,
+                        f"'{p.key}' of {c.name} refers to {target.name}, which has no ident parameter",
+                        p.type.command,
+                    )

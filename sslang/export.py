@@ -67,8 +67,13 @@ def to_trimesh_scene(model: CompiledScene) -> trimesh.Scene:
     for name, node in model.nodes.items():
         mesh = trimesh.Trimesh(node.vertices, node.faces, process=False)
         rgba = list(node.color)
-        mat = PBRMaterial(name=name, baseColorFactor=rgba, metallicFactor=0.0, roughnessFactor=0.9,
-                          alphaMode="BLEND" if rgba[3] < 255 else None)
+        mat = PBRMaterial(
+            name=name,
+            baseColorFactor=rgba,
+            metallicFactor=0.0,
+            roughnessFactor=0.9,
+            alphaMode="BLEND" if rgba[3] < 255 else None,
+        )
         mesh.visual = TextureVisuals(material=mat)
         e = node.entity
         extras = {
@@ -80,8 +85,14 @@ def to_trimesh_scene(model: CompiledScene) -> trimesh.Scene:
             "provenance": _provenance(model, node.face_entity),
         }
         if name.startswith(("floor_", "ceiling_")):
-            extras = {"command": "slab", "id": None, "params": {}, "line": 0,
-                      "members": extras["members"], "provenance": [[0, len(node.faces), name]]}
+            extras = {
+                "command": "slab",
+                "id": None,
+                "params": {},
+                "line": 0,
+                "members": extras["members"],
+                "provenance": [[0, len(node.faces), name]],
+            }
         mesh.metadata["extras"] = extras
         out.add_geometry(mesh, node_name=name, geom_name=name)
     out.metadata["sslang"] = {
@@ -100,19 +111,22 @@ def union_mesh(model: CompiledScene) -> trimesh.Trimesh:
 
     if not model.nodes:
         raise SslangError(f"{model.source.filename}: the scene has no solids to write")
-    from .compiler import mesh_arrays
+    from .compiler import check_watertight, mesh_arrays, repair_slivers
 
     solids = list(model._solids.values())
     u = Manifold.batch_boolean(solids, OpType.Add) if len(solids) > 1 else solids[0]
     if u.status() != Error.NoError:
         raise SslangError(f"union of the scene failed ({u.status()})")
-    verts, faces, ent, _ = mesh_arrays(u, model._origin, 0)
+    verts, faces, ent = mesh_arrays(u, model._origin, 0)
+    if check_watertight({"": (verts, faces)}):
+        verts, faces, ent, _ = repair_slivers(u, verts, faces, ent)
     color_of = {}
     for node in model.nodes.values():
         for i in np.unique(node.face_entity):
             color_of.setdefault(int(i), node.color)
-    palette = np.array([color_of.get(i, (200, 200, 200, 255)) for i in range(max(color_of, default=0) + 1)],
-                       dtype=np.uint8)
+    palette = np.array(
+        [color_of.get(i, (200, 200, 200, 255)) for i in range(max(color_of, default=0) + 1)], dtype=np.uint8
+    )
     colors = palette[ent]
     out = trimesh.Trimesh(verts, faces, face_colors=colors, process=False)
     out.face_attributes["entity"] = ent

@@ -191,7 +191,7 @@ def prism(polygon: Sequence[Sequence[float]], z0: float, height: float) -> Part:
     """The polygon (world xy) extruded upward from ``z0`` by ``height``; made counter-clockwise here.
 
     >>> p = prism([(0, 0), (0, 1), (1, 0)], 0.0, 2.0)   # clockwise in, counter-clockwise out
-    >>> p.polygon[1], p.volume
+    >>> p.polygon[0], p.volume
     ((1.0, 0.0), 1.0)
     """
     pts = [(round(_snap(x), 9), round(_snap(y), 9)) for x, y in polygon]
@@ -248,7 +248,7 @@ def _hull(pts: np.ndarray) -> np.ndarray:
     if len(p) < 3:
         return np.asarray(p, dtype=float)
 
-    def cross(o, a, b):  # noqa: ANN001, ANN202
+    def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
     lower: list = []

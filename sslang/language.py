@@ -123,7 +123,7 @@ class Language:
         """Read a scene file (UTF-8)."""
         return self.reader.read_file(path, lenient=lenient)
 
-    def tokenizer(self, profile: str = "native", **options: object):  # noqa: ANN201
+    def tokenizer(self, profile: str = "native", **options: object):
         """The tokenizer of a profile ("native" or "ase"), built once per option set."""
         from .tokenizer import make_tokenizer
 
@@ -185,6 +185,21 @@ def available_extensions() -> dict[str, str]:
     return out
 
 
+@lru_cache(maxsize=1)
+def extension_commands() -> dict[str, str]:
+    """Commands declared by the known extensions, and the extension that declares each
+    (for "use --ext prim" hints when a file uses a command of an unselected extension)."""
+    out: dict[str, str] = {}
+    for name in available_extensions():
+        try:
+            text = _extension_fragment(name).text
+        except SslangError:
+            continue
+        for m in re.finditer(r"^(make_\w+)\s*:", text, re.M):
+            out.setdefault(m.group(1), name)
+    return out
+
+
 def _extension_fragment(name: str) -> Fragment:
     path = Path(name)
     if name.endswith(".lark") or "/" in name or "\\" in name:
@@ -196,8 +211,12 @@ def _extension_fragment(name: str) -> Fragment:
     res = root.joinpath(f"{name}.lark")
     if res.is_file():
         has_module = root.joinpath(f"{name}.py").is_file()
-        return Fragment(f"extensions/{name}.lark", res.read_text(encoding="utf-8"), name,
-                        f"sslang.extensions.{name}" if has_module else "")
+        return Fragment(
+            f"extensions/{name}.lark",
+            res.read_text(encoding="utf-8"),
+            name,
+            f"sslang.extensions.{name}" if has_module else "",
+        )
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
         if ep.name == name:
             spec = importlib.util.find_spec(ep.value)

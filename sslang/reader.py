@@ -168,7 +168,9 @@ class Reader:
             warnings=sorted(diags, key=_diag_order),
         )
 
-    def _columns(self, f: _FastLine, bucket: list, filename: str, diags: list[Diagnostic], lenient: bool) -> list[Entity]:
+    def _columns(
+        self, f: _FastLine, bucket: list, filename: str, diags: list[Diagnostic], lenient: bool
+    ) -> list[Entity]:
         columns = list(zip(*map(_groups, map(_second, bucket)), strict=True))
         try:
             values = [list(map(conv, col)) for conv, col in zip(f.converters, columns, strict=True)]
@@ -257,9 +259,16 @@ class Reader:
             for e, v in zip(group, col, strict=True):
                 if v in first:
                     line, c = e.position(key)
-                    diags.append(_diag(filename, line, c,
-                                       f"duplicate id {v}: {name} {v} is already defined on line {first[v].line}",
-                                       e.source, lenient))
+                    diags.append(
+                        _diag(
+                            filename,
+                            line,
+                            c,
+                            f"duplicate id {v}: {name} {v} is already defined on line {first[v].line}",
+                            e.source,
+                            lenient,
+                        )
+                    )
                     dropped.add(id(e))
                 else:
                     first[v] = e
@@ -276,8 +285,11 @@ class Reader:
                         hint = f"{target} ids here: {_ranges(have)}" if have else f"the scene has no {target}"
                         if none is not None:
                             hint += f"; {none} means none"
-                        diags.append(_diag(filename, line, c, f"{name} {key}={v}: no {target} with id {v}",
-                                           e.source, lenient, hint))
+                        diags.append(
+                            _diag(
+                                filename, line, c, f"{name} {key}={v}: no {target} with id {v}", e.source, lenient, hint
+                            )
+                        )
                         dropped.add(id(e))
         if lenient and dropped:
             entities[:] = [e for e in entities if id(e) not in dropped]
@@ -310,16 +322,21 @@ class Reader:
 
         lead = len(line) - len(line.lstrip())
         pieces = _split(line)  # [(text, start column 0-based)]
-        name, name_at = pieces[0][0].strip(), pieces[0][1]
-        name_col = name_at + (len(pieces[0][0]) - len(pieces[0][0].lstrip())) + 1
+        name = pieces[0][0].strip()
         decl = self.language.commands.get(name)
         if decl is None:
             if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
                 self._syntax(line, number, filename, diags, raw, lenient)
                 return None
-            hint = suggest(name, list(self.language.commands))
-            if not hint:
-                hint = "known commands: " + ", ".join(self.language.commands)
+            from .language import extension_commands
+
+            ext = extension_commands().get(name)
+            if ext is not None:
+                hint = f"{name} is declared by the extension '{ext}': select it with --ext {ext}"
+            else:
+                hint = suggest(name, list(self.language.commands)) or "known commands: " + ", ".join(
+                    self.language.commands
+                )
             err(lead + 1, f"unknown command '{name}'", hint)
             return None
         values: dict[int, object] = {}
@@ -332,7 +349,9 @@ class Reader:
                     self._syntax(line, number, filename, diags, raw, lenient)
                     return None
                 col = at + len(text) - len(text.lstrip()) + 1
-                err(col, f"{name} takes key=value parameters; got '{text.strip()}'", self._expected_at(decl, last_index))
+                err(
+                    col, f"{name} takes key=value parameters; got '{text.strip()}'", self._expected_at(decl, last_index)
+                )
                 continue
             key_text, _, value_text = text.partition("=")
             key = key_text.strip()
@@ -365,26 +384,36 @@ class Reader:
         if missing:
             shown = ", ".join(f"{p.key}={p.type.placeholder()}" for p in missing[:3])
             more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
-            err(len(line.rstrip()) + 1, f"{name} is missing {shown}{more}",
-                f"{name} expects " + ", ".join(f"{p.key}=" for p in decl.params if not p.optional))
-        if out_of_order and len(diags) == before:
+            err(
+                len(line.rstrip()) + 1,
+                f"{name} is missing {shown}{more}",
+                f"{name} expects " + ", ".join(f"{p.key}=" for p in decl.params if not p.optional),
+            )
+        if len(diags) != before:
+            return None  # the line's own problems are reported; in lenient mode it is skipped
+        if out_of_order:
             msg = f"keys of {name} are out of order; they are written " + ", ".join(decl.keys)
-            if lenient:
-                diags.append(Diagnostic(filename, number, lead + 1, msg + " (reordered)", raw, "warning"))
-            else:
+            if not lenient:
                 err(lead + 1, msg, "`sslang fmt` writes them in order")
-        if len(diags) != before and any(d.severity == "error" or lenient for d in diags[before:]):
-            if not (lenient and out_of_order and all(d.severity == "warning" for d in diags[before:])):
                 return None
-        ordered = [values[i] if i in values else p.default for i, p in enumerate(decl.params)]
+            diags.append(Diagnostic(filename, number, lead + 1, msg + " (reordered)", raw, "warning"))
+        ordered = [values.get(i, p.default) for i, p in enumerate(decl.params)]
         explicit = frozenset(decl.params[i].key for i in given)
         e = Entity(decl, ordered, number, raw, explicit, comment)
         for p, v in zip(decl.params, ordered, strict=True):
             if isinstance(p.type, Label) and v not in p.type.vocabulary:
                 col = e.position(p.key)[1]
-                diags.append(Diagnostic(filename, number, col,
-                                        f"{name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
-                                        raw, "warning", suggest(str(v), p.type.vocabulary)))
+                diags.append(
+                    Diagnostic(
+                        filename,
+                        number,
+                        col,
+                        f"{name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
+                        raw,
+                        "warning",
+                        suggest(str(v), p.type.vocabulary),
+                    )
+                )
         return e
 
     def _expected_at(self, decl: CommandDecl, last_index: int) -> str:
@@ -401,15 +430,26 @@ class Reader:
             col = getattr(e, "column", 1) or 1
             if isinstance(e, UnexpectedEOF):
                 col = len(line.rstrip()) + 1
-            expected = _pretty_expected(self.language, getattr(e, "expected", None) or getattr(e, "allowed", None) or ())
+            expected = _pretty_expected(
+                self.language, getattr(e, "expected", None) or getattr(e, "allowed", None) or ()
+            )
             if isinstance(e, UnexpectedToken):
                 got = f"'{e.token}'" if e.token.type != "$END" else "the end of the line"
             elif isinstance(e, UnexpectedCharacters):
                 got = repr(line[col - 1]) if col - 1 < len(line) else "the end of the line"
             else:
                 got = "the end of the line"
-            diags.append(_diag(filename, number, col, f"syntax error: unexpected {got}", raw, lenient,
-                               f"expected {expected}" if expected else ""))
+            diags.append(
+                _diag(
+                    filename,
+                    number,
+                    col,
+                    f"syntax error: unexpected {got}",
+                    raw,
+                    lenient,
+                    f"expected {expected}" if expected else "",
+                )
+            )
             return
         diags.append(_diag(filename, number, 1, "syntax error", raw, lenient))
 
@@ -426,7 +466,7 @@ def _diag_order(d: Diagnostic) -> tuple[int, int]:
     return (d.line, d.column)
 
 
-def _pretty_expected(language: Language, names) -> str:  # noqa: ANN001
+def _pretty_expected(language: Language, names) -> str:
     shown = []
     for n in sorted(set(names)):
         if n in ("$END", "_NL", "COMMENT"):
@@ -478,13 +518,15 @@ def _ranges(ids: list[int]) -> str:
     return ", ".join(out[:6]) + (" ..." if len(out) > 6 else "")
 
 
-def read_scene(text: str, language: Language | None = None, filename: str = "<string>", *, lenient: bool = False) -> Scene:
+def read_scene(
+    text: str, language: Language | None = None, filename: str = "<string>", *, lenient: bool = False
+) -> Scene:
     """Read scene text with ``language`` (the base language by default).
 
     >>> scene = read_scene("make_window, id=2000, wall_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, "
     ...                    "position_z=1.5, width=1.0, height=1.0", lenient=True)
     >>> len(scene), [str(w).splitlines()[0] for w in scene.warnings]
-    (0, ['<string>:1:33: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
+    (0, ['<string>:1:31: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
     """
     if language is None:
         from .language import load_language

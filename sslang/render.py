@@ -40,11 +40,13 @@ WALL_FILL = "#b8b8b0"
 WALL_EDGE = "#3a3a3a"
 DOOR = "#8c5a2b"
 WINDOW = "#2b7bb9"
+#: Parts whose bottom is this far (m) above the floor are drawn dashed (beams, wall cabinets).
+OVERHEAD = 1.2
 #: Colours of the first and second scene in comparisons (ground truth, prediction).
 COMPARE = ("#1f4e9c", "#d1392b")
 
 
-def _pyplot():  # noqa: ANN202
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,8 +59,9 @@ def _rgb(c: Sequence[int]) -> tuple[float, float, float]:
     return (c[0] / 255, c[1] / 255, c[2] / 255)
 
 
-def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | None = None,
-              *, labels: bool = True) -> None:
+def plot_plan(
+    ax: Axes, scene: Scene, color: str | None = None, label: str | None = None, *, labels: bool = True
+) -> None:
     """Draw the floor plan of ``scene`` on ``ax``.
 
     With ``color`` everything is drawn in that one colour (for overlays) and
@@ -79,6 +82,8 @@ def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | Non
     z_wall, z_open, z_obj = 2, 3, 4
     cut_regions = []
     first_wall = True
+    walls = scene.of("make_wall")
+    floor = min((min(float(w["a_z"]), float(w["b_z"])) for w in walls), default=-math.inf)
     for e in scene:
         fn = table[e.command]
         parts = list(_as_list(fn(e, ctx))) if fn is not None else []
@@ -94,25 +99,59 @@ def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | Non
                 host = ctx.entity("make_bbox", p.targets[0][1]) if p.role == "into" else e
                 c = color if mono else _rgb(class_color(str(host["class"]) if host is not None else cls))
                 fp = p.footprint()
-                ax.add_patch(Polygon(fp, closed=True, fill=not mono, facecolor=(*_rgb_any(c), 0.25),
-                                     edgecolor=c, lw=1.0, zorder=z_obj))
+                ax.add_patch(
+                    Polygon(
+                        fp,
+                        closed=True,
+                        fill=not mono,
+                        facecolor=(*_rgb_any(c), 0.25),
+                        edgecolor=c,
+                        lw=1.0,
+                        zorder=z_obj,
+                    )
+                )
                 if labels and e.command == "make_bbox":
-                    ax.text(float(e["position_x"]), float(e["position_y"]), cls.replace("_", " "), fontsize=6,
-                            ha="center", va="center", color="black" if not mono else color, zorder=z_obj + 2,
-                            clip_on=True)
+                    ax.text(
+                        float(e["position_x"]),
+                        float(e["position_y"]),
+                        cls.replace("_", " "),
+                        fontsize=6,
+                        ha="center",
+                        va="center",
+                        color="black" if not mono else color,
+                        zorder=z_obj + 2,
+                        clip_on=True,
+                    )
+            elif _bottom(p) > floor + OVERHEAD:
+                # Beams and other parts high above the floor: dashed outline, as plans draw them.
+                ax.add_patch(
+                    Polygon(
+                        p.footprint(), closed=True, fill=False, edgecolor=edge, lw=0.8, ls="--", zorder=z_wall + 0.5
+                    )
+                )
             else:
-                fp = p.footprint()
                 kw = {"label": (label or "walls") if first_wall else None}
                 first_wall = False
-                ax.add_patch(Polygon(fp, closed=True, facecolor=wall_fill, alpha=wall_alpha, edgecolor=edge,
-                                     lw=0.8, zorder=z_wall, **kw))
+                ax.add_patch(
+                    Polygon(
+                        p.footprint(),
+                        closed=True,
+                        facecolor=wall_fill,
+                        alpha=wall_alpha,
+                        edgecolor=edge,
+                        lw=0.8,
+                        zorder=z_wall,
+                        **kw,
+                    )
+                )
     for e, p in cut_regions:
         w, t = p.size[0], p.size[1] - 2 * ctx.options.cutter_margin
         r = np.asarray(p.rotation)
         u, n = r[:2, 0], r[:2, 1]
         c = np.asarray(p.center[:2])
-        quad = np.array([c - u * w / 2 - n * t / 2, c + u * w / 2 - n * t / 2, c + u * w / 2 + n * t / 2,
-                         c - u * w / 2 + n * t / 2])
+        quad = np.array(
+            [c - u * w / 2 - n * t / 2, c + u * w / 2 - n * t / 2, c + u * w / 2 + n * t / 2, c - u * w / 2 + n * t / 2]
+        )
         ax.add_patch(Polygon(quad, closed=True, facecolor="white", edgecolor="none", zorder=z_open))
         if e.command == "make_window":
             for off in (-t / 4, t / 4):
@@ -120,7 +159,7 @@ def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | Non
                 ax.plot([a[0], b[0]], [a[1], b[1]], color=color or WINDOW, lw=1.2, zorder=z_open + 1)
     # Doors: the leaf at its open angle (90° when the scene has no door states) and the swing arc.
     seen_doors = set()
-    for e, p in cut_regions:
+    for e, _p in cut_regions:
         if e.command != "make_door" or id(e) in seen_doors:
             continue
         seen_doors.add(id(e))
@@ -148,10 +187,15 @@ def plot_plan(ax: Axes, scene: Scene, color: str | None = None, label: str | Non
         a0 = math.degrees(math.atan2(closed[1], closed[0]))
         a1 = math.degrees(math.atan2(leaf[1], leaf[0]))
         lo, hi = (a0, a1) if (a1 - a0) % 360 <= 180 else (a1, a0)
-        ax.add_patch(Arc(hinge_pt, 2 * w, 2 * w, theta1=lo, theta2=hi, color=dc, lw=0.8, ls="--",
-                         zorder=z_open + 1))
+        ax.add_patch(Arc(hinge_pt, 2 * w, 2 * w, theta1=lo, theta2=hi, color=dc, lw=0.8, ls="--", zorder=z_open + 1))
     ax.set_aspect("equal")
     ax.autoscale_view()
+
+
+def _bottom(p: object) -> float:
+    r = np.abs(np.asarray(p.rotation))  # type: ignore[attr-defined]
+    half = r @ (np.asarray(p.size) / 2)  # type: ignore[attr-defined]
+    return float(p.center[2] - half[2]) if p.shape != "prism" else float(p.center[2])  # type: ignore[attr-defined]
 
 
 def _rgb_any(c: object) -> tuple[float, float, float]:
@@ -188,7 +232,8 @@ def load_points(path: str | Path) -> np.ndarray:
         elif name.endswith(".npz"):
             with np.load(path) as z:
                 key = next((k for k in ("points", "xyz", "pts") if k in z), None) or next(
-                    k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3)
+                    k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3
+                )
                 pts = np.asarray(z[key])[:, :3]
         elif name.endswith((".csv", ".csv.gz")):
             opener = gzip.open if name.endswith(".gz") else open
@@ -208,15 +253,24 @@ def _scale_bar(ax: Axes) -> None:
     y0, y1 = ax.get_ylim()
     span = x1 - x0
     length = next((s for s in (0.5, 1, 2, 5, 10, 20) if s >= span / 8), 50)
-    bx, by = x0 + span * 0.04, y0 + (y1 - y0) * 0.04
+    # Room below the drawing for the bar, so it never covers a wall.
+    y0 -= (y1 - y0) * 0.08
+    ax.set_ylim(y0, y1)
+    bx, by = x0 + span * 0.03, y0 + (y1 - y0) * 0.025
     ax.plot([bx, bx + length], [by, by], color="black", lw=3, solid_capstyle="butt", zorder=10)
-    ax.text(bx + length / 2, by + (y1 - y0) * 0.012, f"{length:g} m", ha="center", va="bottom", fontsize=8,
-            zorder=10)
+    ax.text(bx + length / 2, by + (y1 - y0) * 0.012, f"{length:g} m", ha="center", va="bottom", fontsize=8, zorder=10)
 
 
-def render_plan(scene: Scene, out_path: str | Path, compare: Scene | None = None, points: object = None,
-                title: str | None = None, *, names: tuple[str, str] = ("ground truth", "prediction"),
-                dpi: int = 150) -> Path:
+def render_plan(
+    scene: Scene,
+    out_path: str | Path,
+    compare: Scene | None = None,
+    points: object = None,
+    title: str | None = None,
+    *,
+    names: tuple[str, str] = ("ground truth", "prediction"),
+    dpi: int = 150,
+) -> Path:
     """Write a floor-plan PNG of ``scene`` to ``out_path``; returns the path.
 
     ``compare``: a second scene drawn over the first in a second colour, the
@@ -232,18 +286,22 @@ def render_plan(scene: Scene, out_path: str | Path, compare: Scene | None = None
         pts = points if isinstance(points, np.ndarray) else load_points(points)  # type: ignore[arg-type]
         if len(pts) > 200_000:
             pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c="#7a7a7a", alpha=0.35, linewidths=0, zorder=1,
-                   rasterized=True)
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c="#7a7a7a", alpha=0.35, linewidths=0, zorder=1, rasterized=True)
     handles = []
     if compare is None:
         plot_plan(ax, scene)
-        handles += [Patch(facecolor=WALL_FILL, edgecolor=WALL_EDGE, label="wall"),
-                    Line2D([], [], color=DOOR, label="door"), Line2D([], [], color=WINDOW, label="window")]
+        handles += [
+            Patch(facecolor=WALL_FILL, edgecolor=WALL_EDGE, label="wall"),
+            Line2D([], [], color=DOOR, label="door"),
+            Line2D([], [], color=WINDOW, label="window"),
+        ]
         from .compiler import class_color
 
         classes = sorted({str(e["class"]) for e in scene.of("make_bbox")})
-        handles += [Patch(facecolor=(*_rgb(class_color(c)), 0.25), edgecolor=_rgb(class_color(c)),
-                          label=c.replace("_", " ")) for c in classes]
+        handles += [
+            Patch(facecolor=(*_rgb(class_color(c)), 0.25), edgecolor=_rgb(class_color(c)), label=c.replace("_", " "))
+            for c in classes
+        ]
     else:
         plot_plan(ax, scene, color=COMPARE[0], label=names[0], labels=False)
         plot_plan(ax, compare, color=COMPARE[1], label=names[1], labels=False)
@@ -258,15 +316,21 @@ def render_plan(scene: Scene, out_path: str | Path, compare: Scene | None = None
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.set_title(title or Path(scene.filename).name)
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    fig.tight_layout()
     out = Path(out_path)
-    fig.savefig(out, dpi=dpi)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out
 
 
-def render_3d(model: CompiledScene, out_path: str | Path, title: str | None = None, *, dpi: int = 150,
-              elev: float = 35.0, azim: float = -60.0) -> Path:
+def render_3d(
+    model: CompiledScene,
+    out_path: str | Path,
+    title: str | None = None,
+    *,
+    dpi: int = 150,
+    elev: float = 35.0,
+    azim: float = -60.0,
+) -> Path:
     """Write a shaded 3D view of a compiled scene (matplotlib: painter's-algorithm artefacts possible)."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -288,23 +352,21 @@ def render_3d(model: CompiledScene, out_path: str | Path, title: str | None = No
         base = np.asarray(node.color[:3]) / 255
         alpha = node.color[3] / 255
         colors = np.c_[np.clip(base[None] * shade[:, None], 0, 1), np.full(len(tris), alpha)]
-        ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolors="none"))
+        ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolors=colors, linewidths=0.3))
         lo = np.minimum(lo, node.vertices.min(axis=0))
         hi = np.maximum(hi, node.vertices.max(axis=0))
     if np.all(np.isfinite(lo)):
-        c = (lo + hi) / 2
-        r = float(max(hi - lo)) / 2 or 1.0
-        ax.set_xlim(c[0] - r, c[0] + r)
-        ax.set_ylim(c[1] - r, c[1] + r)
-        ax.set_zlim(max(lo[2], c[2] - r), max(lo[2], c[2] - r) + 2 * r)
-        ax.set_box_aspect((1, 1, 1))
+        ext = np.maximum(hi - lo, 1e-3)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(tuple(ext))  # true proportions
     ax.view_init(elev=elev, azim=azim)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.set_title(title or Path(model.source.filename).name)
-    fig.tight_layout()
     out = Path(out_path)
-    fig.savefig(out, dpi=dpi)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out

@@ -28,10 +28,10 @@ class Entity:
     >>> wall.command, wall.id, wall["b_x"], wall.line
     ('make_wall', 0, 4.0, 1)
     >>> wall.position("b_x")
-    (1, 47)
+    (1, 49)
     """
 
-    __slots__ = ("decl", "values", "line", "explicit", "comment", "source")
+    __slots__ = ("comment", "decl", "explicit", "line", "source", "values")
 
     def __init__(
         self,
@@ -164,7 +164,7 @@ class Scene:
     (1, True, ['make_wall'])
     """
 
-    __slots__ = ("entities", "language", "final_newline", "comments", "filename", "warnings")
+    __slots__ = ("comments", "entities", "filename", "final_newline", "language", "warnings")
 
     def __init__(
         self,

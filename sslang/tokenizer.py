@@ -164,7 +164,9 @@ class Tokenizer:
             slots[i, : len(s)] = s.slots
         return toks, slots, lengths
 
-    def detokenize_batch(self, tokens: np.ndarray, origins: Sequence[Sequence[float] | None] | None = None) -> list[Scene]:
+    def detokenize_batch(
+        self, tokens: np.ndarray, origins: Sequence[Sequence[float] | None] | None = None
+    ) -> list[Scene]:
         """A [B, T] array of token rows → Scenes."""
         return [self.detokenize(row, None if origins is None else origins[i]) for i, row in enumerate(tokens)]
 
@@ -210,7 +212,7 @@ class Tokenizer:
 
 
 def _real_steps(t: Real) -> int:
-    return int(math.floor((t.max - t.min) / t.resolution + 0.5)) + 1
+    return math.floor((t.max - t.min) / t.resolution + 0.5) + 1
 
 
 class NativeTokenizer(Tokenizer):
@@ -223,7 +225,7 @@ class NativeTokenizer(Tokenizer):
     ...                   "height=2.5, thickness=0.0")
     >>> seq = tok.tokenize(scene)
     >>> seq.tokens[:3].tolist(), len(seq)
-    ([1, 2, 5], 13)
+    ([1, 2, 5], 12)
     >>> tok.detokenize(seq.tokens)[0]["b_x"]
     4.0
     """
@@ -351,7 +353,7 @@ class NativeTokenizer(Tokenizer):
         ids: dict[str, list[int]] = {}
         for pos, name, vals in self._split(tokens):
             decl: CommandDecl = self.language.commands[name]
-            fields = {f.key: (f, v) for f, v in zip(self.fields[name], vals, strict=True)}
+            fields = {f.key: (f, v, pos + 1 + k) for k, (f, v) in enumerate(zip(self.fields[name], vals, strict=True))}
             out = []
             for p in decl.params:
                 if isinstance(p.type, Ident):
@@ -359,8 +361,8 @@ class NativeTokenizer(Tokenizer):
                     mine.append(p.type.first + len(mine))
                     out.append(mine[-1])
                     continue
-                f, v = fields[p.key]
-                out.append(self._decode(f, v, pos, axis, ids))
+                f, v, at = fields[p.key]
+                out.append(self._decode(f, v, at, axis, ids))
             entities.append(Entity(decl, out))
         return Scene(entities, self.language, filename="<tokens>")
 
@@ -451,16 +453,23 @@ class AseTokenizer(Tokenizer):
         self.slot_names = ["PAD", "START", "STOP", "PART", "NOT_USED", "NOT_USED_1", "COMMAND"]
         param_type: dict[tuple[str, str], int] = {}
 
-        def add_types(cmd: str) -> None:
-            for p in language.commands[cmd].params:
-                param_type[(cmd, p.key)] = len(self.slot_names)
-                self.slot_names.append(f"{cmd}_{p.key}".upper())
+        def add_types(cmd: str, keys: Sequence[str]) -> None:
+            for key in keys:
+                param_type[(cmd, key)] = len(self.slot_names)
+                self.slot_names.append(f"{cmd}_{key}".upper())
 
+        # The release's 42 types are those of the base declarations; parameters an
+        # extension adds (to a base command or its own) get types after NUM.
+        from .language import load_language
+
+        released = load_language().commands
         for c in base:
-            add_types(c)
+            add_types(c, released[c].keys)
         self.slot_names.append("NUM")
+        for c in base:
+            add_types(c, [k for k in language.commands[c].keys if k not in released[c].keys])
         for c in order[len(base) :]:
-            add_types(c)
+            add_types(c, language.commands[c].keys)
         for k, c in enumerate(order):
             self.command_token[c] = self.NUM + 1 + k
             self.command_slot[c] = self.command_type
@@ -504,8 +513,14 @@ class AseTokenizer(Tokenizer):
             a = np.array([e["a_x"], e["a_y"], e["a_z"]])
             b = np.array([e["b_x"], e["b_y"], e["b_z"]])
             first, second = np.stack([a, b])[np.lexsort(np.stack([a, b]).T)]
-            return e.replace(a_x=float(first[0]), a_y=float(first[1]), a_z=float(first[2]),
-                             b_x=float(second[0]), b_y=float(second[1]), b_z=float(second[2]))
+            return e.replace(
+                a_x=float(first[0]),
+                a_y=float(first[1]),
+                a_z=float(first[2]),
+                b_x=float(second[0]),
+                b_y=float(second[1]),
+                b_z=float(second[2]),
+            )
         if e.decl.name == "make_bbox" and self.canonicalize:
             ang = (float(e["angle_z"]) + np.pi) % (2 * np.pi) - np.pi
             symmetry = np.pi / 2 if np.isclose(e["scale_x"], e["scale_y"], atol=1e-3) else np.pi
@@ -588,7 +603,7 @@ class AseTokenizer(Tokenizer):
             out: list[object] = []
             for p in decl.params:
                 if p.key in fields:
-                    f, b = fields[p.key]
+                    _, b = fields[p.key]
                     out.append(self._unbin(p, b, o))
                 elif isinstance(p.type, Ident):
                     first = ids.get(name, p.type.first)

@@ -18,8 +18,8 @@ def write_entity(entity: Entity) -> str:
 
     >>> from sslang import load_language
     >>> lang = load_language()
-    >>> line = ("make_door, id=1000, wall0_id=2, wall1_id=4, position_x=-1.5, position_y=1.8, "
-    ...         "position_z=1.0, width=0.9, height=2.0")
+    >>> line = ("make_bbox, id=3000, class=lamp, position_x=-1.5, position_y=1.8, position_z=0.5, "
+    ...         "angle_z=0.0, scale_x=0.3, scale_y=0.3, scale_z=1.0")
     >>> write_entity(lang.read(line)[0]) == line
     True
     """

@@ -19,22 +19,26 @@ LANG = load_language()
 EXT = load_language(["curved_wall", "wall_prim", "pillar"])
 
 
-def wall(i: int, ax: float, ay: float, bx: float, by: float, h: float = 2.5, lang=LANG) -> Entity:  # noqa: ANN001
-    return Entity.make(lang, "make_wall", id=i, a_x=ax, a_y=ay, a_z=0.0, b_x=bx, b_y=by, b_z=0.0, height=h,
-                       thickness=0.0)
+def wall(i: int, ax: float, ay: float, bx: float, by: float, h: float = 2.5, lang=LANG) -> Entity:
+    return Entity.make(
+        lang, "make_wall", id=i, a_x=ax, a_y=ay, a_z=0.0, b_x=bx, b_y=by, b_z=0.0, height=h, thickness=0.0
+    )
 
 
 def opening(cmd: str, i: int, w0: int, x: float, y: float, z: float, width: float, height: float) -> Entity:
-    return Entity.make(LANG, cmd, id=i, wall0_id=w0, wall1_id=-1, position_x=x, position_y=y, position_z=z,
-                       width=width, height=height)
+    return Entity.make(
+        LANG, cmd, id=i, wall0_id=w0, wall1_id=-1, position_x=x, position_y=y, position_z=z, width=width, height=height
+    )
 
 
 def room(x0: float = 0.0, y0: float = 0.0, w: float = 4.0, d: float = 3.0, first: int = 0) -> list[Entity]:
     c = [(x0, y0), (x0 + w, y0), (x0 + w, y0 + d), (x0, y0 + d)]
     walls = [wall(first + k, *c[k], *c[(k + 1) % 4]) for k in range(4)]
-    return [*walls,
-            opening("make_door", 1000 + first, first, x0 + 1.0, y0, 1.0, 0.9, 2.0),
-            opening("make_window", 2000 + first, first + 1, x0 + w, y0 + 1.5, 1.5, 1.2, 1.0)]
+    return [
+        *walls,
+        opening("make_door", 1000 + first, first, x0 + 1.0, y0, 1.0, 0.9, 2.0),
+        opening("make_window", 2000 + first, first + 1, x0 + w, y0 + 1.5, 1.5, 1.2, 1.0),
+    ]
 
 
 def shifted(entities: list[Entity], dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> list[Entity]:
@@ -72,7 +76,7 @@ def test_a_3cm_shift_passes_at_5cm_and_fails_at_2cm():
         assert e["f1"][i5] == 1.0, cls
         assert e["f1"][i2] == 0.0, cls
         assert e["median_cm"] == pytest.approx(3.0)
-    assert s["mean"]["f1"][i3] == 1.0  # 3.0000000000000027 cm? no: the distance is ≤ 3 cm up to rounding
+    assert s["mean"]["f1"][i3] == 1.0  # 3 cm off is within 3 cm (float noise is not decisive)
     # average F1: 0 at 1 and 2 cm, 1 from 3 cm on: 14 of 16 thresholds
     assert s["mean"]["avg_f1"] == pytest.approx(14 / 16)
 
@@ -116,10 +120,14 @@ def test_entity_distance_is_the_largest_corner_gap_of_the_best_pairing():
 
 
 def test_curved_walls_compare_in_curve_order_either_way():
-    cw = "make_curved_wall, id=5000, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, c1_x=1.0, c1_y=1.0, " \
-         "c2_x=3.0, c2_y=1.0, height=2.5, thickness=0.0"
-    rev = "make_curved_wall, id=5000, a_x=4.0, a_y=0.0, a_z=0.0, b_x=0.0, b_y=0.0, b_z=0.0, c1_x=3.0, c1_y=1.0, " \
-          "c2_x=1.0, c2_y=1.0, height=2.5, thickness=0.0"
+    cw = (
+        "make_curved_wall, id=5000, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, c1_x=1.0, c1_y=1.0, "
+        "c2_x=3.0, c2_y=1.0, height=2.5, thickness=0.0"
+    )
+    rev = (
+        "make_curved_wall, id=5000, a_x=4.0, a_y=0.0, a_z=0.0, b_x=0.0, b_y=0.0, b_z=0.0, c1_x=3.0, c1_y=1.0, "
+        "c2_x=1.0, c2_y=1.0, height=2.5, thickness=0.0"
+    )
     m = match_layout(EXT.read(rev), EXT.read(cw))["curved_wall"]
     assert m.values.tolist() == [pytest.approx(0.0)]
     pts = layout_points(EXT.read(cw))["curved_wall"]
@@ -127,10 +135,12 @@ def test_curved_walls_compare_in_curve_order_either_way():
 
 
 def test_pillars_and_wall_prims_are_scored_by_their_cuboid_corners():
-    text = ("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
-            "make_wall_prim, wall_id=0, pos_x=1.0, pos_y=0.0, pos_z=1.0, size_x=0.5, size_y=0.3, size_z=2.0\n"
-            "make_pillar, id=4000, shape=round, position_x=2.0, position_y=2.0, position_z=0.0, width=0.4, "
-            "height=2.5\n")
+    text = (
+        "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+        "make_wall_prim, wall_id=0, pos_x=1.0, pos_y=0.0, pos_z=1.0, size_x=0.5, size_y=0.3, size_z=2.0\n"
+        "make_pillar, id=4000, shape=round, position_x=2.0, position_y=2.0, position_z=0.0, width=0.4, "
+        "height=2.5\n"
+    )
     gt = EXT.read(text)
     pred = EXT.read(text.replace("pos_x=1.0", "pos_x=1.04").replace("position_x=2.0", "position_x=2.07"))
     layout = match_layout(pred, gt)
@@ -141,7 +151,8 @@ def test_pillars_and_wall_prims_are_scored_by_their_cuboid_corners():
 
 # -- the corner assignment ---------------------------------------------------------------------
 quads = st.lists(st.floats(-5, 5, allow_nan=False, width=32), min_size=12, max_size=12).map(
-    lambda v: np.array(v, dtype=float).reshape(4, 3))
+    lambda v: np.array(v, dtype=float).reshape(4, 3)
+)
 
 
 @settings(max_examples=150, deadline=None)
@@ -153,8 +164,11 @@ def test_enumerated_assignment_equals_linear_sum_assignment(a, b):
     # Same optimum total; when the optimum is unique, the same maximum.
     best = min(sum(d[i, p[i]] for i in range(4)) for p in itertools.permutations(range(4)))
     assert d[r, c].sum() == pytest.approx(best)
-    tied = [max(d[i, p[i]] for i in range(4)) for p in itertools.permutations(range(4))
-            if sum(d[i, p[i]] for i in range(4)) <= best + 1e-9]
+    tied = [
+        max(d[i, p[i]] for i in range(4))
+        for p in itertools.permutations(range(4))
+        if sum(d[i, p[i]] for i in range(4)) <= best + 1e-9
+    ]
     assert ours == pytest.approx(min(tied))
     if len(tied) == 1:
         assert ours == pytest.approx(d[r, c].max())
@@ -175,7 +189,7 @@ dyadic = st.integers(-160, 160).map(lambda i: i / 16)  # exact in binary: transl
 
 
 @st.composite
-def scenes(draw) -> tuple[list[Entity], list[Entity]]:  # noqa: ANN001
+def scenes(draw) -> tuple[list[Entity], list[Entity]]:
     """A ground truth of walls with openings, and a prediction: perturbed, some lost, some extra."""
     gt, pred = [], []
     n = draw(st.integers(1, 6))
@@ -201,8 +215,12 @@ def scenes(draw) -> tuple[list[Entity], list[Entity]]:  # noqa: ANN001
 
 
 def _figures(pred: list[Entity], gt: list[Entity]) -> dict:
+    # F1 must not change at all; distances may move by float noise (door corners use a unit vector).
     s = summary(pred, gt)["layout"]
-    return {c: (e["f1"], e["median_cm"], e["p90_cm"]) for c, e in s["classes"].items()}
+    return {
+        c: (e["f1"], pytest.approx(e["median_cm"], abs=1e-9), pytest.approx(e["p90_cm"], abs=1e-9))
+        for c, e in s["classes"].items()
+    }
 
 
 @settings(max_examples=60, deadline=None)
@@ -219,8 +237,10 @@ def test_permuting_entities_changes_nothing(pair, rnd):
 @given(scenes())
 def test_swapping_a_walls_corners_changes_nothing(pair):
     pred, gt = pair
-    swap = [e.replace(a_x=e["b_x"], a_y=e["b_y"], b_x=e["a_x"], b_y=e["a_y"]) if e.command == "make_wall" else e
-            for e in pred]
+    swap = [
+        e.replace(a_x=e["b_x"], a_y=e["b_y"], b_x=e["a_x"], b_y=e["a_y"]) if e.command == "make_wall" else e
+        for e in pred
+    ]
     assert _figures(swap, gt) == _figures(pred, gt)
 
 

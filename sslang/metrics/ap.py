@@ -30,6 +30,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .matching import TOLERANCE
+
 __all__ = ["average_precision", "greedy_hits"]
 
 
@@ -50,7 +52,7 @@ def greedy_hits(iou: np.ndarray, confidences: Sequence[float], thresholds: Seque
                 break
             cand = np.where(free, iou[i], -1.0)
             j = int(cand.argmax())
-            if cand[j] >= thr:
+            if cand[j] >= thr - TOLERANCE:
                 hits[i, t] = True
                 free[j] = False
     return hits

@@ -54,7 +54,10 @@ def entity_distances(pred: np.ndarray, gt: np.ndarray, *, ordered: bool = False)
         return np.zeros((n, m))
     if ordered:
         fwd = np.linalg.norm(pred[:, None] - gt[None], axis=-1).max(axis=-1)
-        bwd = np.linalg.norm(pred[:, None] - gt[None, :, ::-1], axis=-1).max(axis=-1)
+        # Points are a base row then a top row, each in curve order: reverse each row.
+        half = pred.shape[1] // 2
+        rev = np.r_[np.arange(half)[::-1], np.arange(half, 2 * half)[::-1]]
+        bwd = np.linalg.norm(pred[:, None] - gt[None][:, :, rev], axis=-1).max(axis=-1)
         return np.minimum(fwd, bwd)
     k = pred.shape[1]
     if k == 4:

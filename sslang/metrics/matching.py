@@ -18,7 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["ClassMatch", "canonical_order", "f1_score", "match"]
+#: slack on thresholds so that float noise does not decide (3 cm off passes at 3 cm: 1 nm, or 1e-9 IoU)
+TOLERANCE = 1e-9
+
+__all__ = ["TOLERANCE", "ClassMatch", "canonical_order", "f1_score", "match"]
 
 
 def f1_score(tp: int, n_pred: int, n_gt: int) -> float:
@@ -47,10 +50,10 @@ class ClassMatch:
     higher_is_better: bool = False
 
     def tp(self, threshold: float) -> int:
-        """Matched pairs within ``threshold`` (distance ≤ t, or IoU ≥ t)."""
+        """Matched pairs within ``threshold`` (distance ≤ t, or IoU ≥ t, up to :data:`TOLERANCE`)."""
         if self.higher_is_better:
-            return int(np.count_nonzero(self.values >= threshold))
-        return int(np.count_nonzero(self.values <= threshold))
+            return int(np.count_nonzero(self.values >= threshold - TOLERANCE))
+        return int(np.count_nonzero(self.values <= threshold + TOLERANCE))
 
     def f1(self, threshold: float) -> float:
         """F1 at one threshold (see :func:`f1_score`)."""
@@ -60,9 +63,9 @@ class ClassMatch:
         """F1 at each threshold, vectorized."""
         t = np.asarray(thresholds, dtype=float)
         if self.higher_is_better:
-            tp = (self.values[None, :] >= t[:, None]).sum(axis=1)
+            tp = (self.values[None, :] >= t[:, None] - TOLERANCE).sum(axis=1)
         else:
-            tp = (self.values[None, :] <= t[:, None]).sum(axis=1)
+            tp = (self.values[None, :] <= t[:, None] + TOLERANCE).sum(axis=1)
         total = self.n_pred + self.n_gt
         return np.ones(len(t)) if total == 0 else 2.0 * tp / total
 

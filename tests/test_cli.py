@@ -1,0 +1,161 @@
+"""The command line: exit codes, located messages on stderr, JSON outputs, no tracebacks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from sslang.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = ROOT / "tests" / "golden"
+BAD = ROOT / "tests" / "bad_input"
+
+
+def run(*args: str, input: str | None = None):
+    return CliRunner().invoke(main, list(args), input=input, catch_exceptions=False)
+
+
+def test_check_valid_files_and_folders_exit_0():
+    r = run("check", str(GOLDEN / "base.ssl"), str(GOLDEN / "comments.ssl"))
+    assert r.exit_code == 0, r.output
+    r = run(
+        "check",
+        "--ext",
+        "prim",
+        "--ext",
+        "curved_wall",
+        "--ext",
+        "wall_prim",
+        "--ext",
+        "door_state",
+        "--ext",
+        "pillar",
+        str(GOLDEN),
+    )
+    assert r.exit_code == 0, r.output
+    assert "4 file(s)" in r.stderr
+
+
+def test_check_invalid_exits_1_with_every_located_message():
+    r = run("check", str(BAD / "several_errors.ssl"))
+    assert r.exit_code == 1
+    assert "several_errors.ssl:4:1: error: unknown command 'make_windoe'" in r.stderr
+    assert "several_errors.ssl:5:79: error:" in r.stderr and "several_errors.ssl:6:42: error:" in r.stderr
+    assert "Traceback" not in r.output
+
+
+def test_check_json_lines():
+    r = run("check", "--json", str(BAD / "nan.ssl"))
+    assert r.exit_code == 1
+    d = json.loads(r.stdout.splitlines()[0])
+    assert (d["line"], d["column"], d["severity"]) == (2, 22, "error")
+
+
+def test_usage_errors_exit_2():
+    assert run("check").exit_code == 2
+    assert run("check", "no/such/file.ssl").exit_code == 2
+    r = run("chekc", "x")
+    assert r.exit_code == 2 and "did you mean 'check'" in r.output
+    assert run("tokenize", str(GOLDEN / "base.ssl"), "--profile", "bpe").exit_code == 2
+
+
+def test_unknown_extension_exits_1():
+    r = run("check", "--ext", "prm", str(GOLDEN / "base.ssl"))
+    assert r.exit_code == 1 and "did you mean 'prim'" in r.stderr
+
+
+def test_fmt_prints_canonical_text():
+    messy = "make_wall , id=0,a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0  \r\n"
+    r = run("fmt", "-", input=messy)
+    assert r.exit_code == 0
+    assert (
+        r.stdout == "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    )
+    text = (GOLDEN / "no_final_newline.ssl").read_text()
+    assert run("fmt", str(GOLDEN / "no_final_newline.ssl")).stdout == text
+
+
+def test_tokenize_json_and_detokenize_round_trip(tmp_path):
+    r = run("tokenize", str(GOLDEN / "base.ssl"), "--json")
+    assert r.exit_code == 0
+    payload = json.loads(r.stdout)
+    assert set(payload) >= {"tokens", "slots", "profile", "language"}
+    assert len(payload["tokens"]) == len(payload["slots"]) and payload["tokens"][0] == 1
+    p = tmp_path / "t.json"
+    p.write_text(r.stdout)
+    back = run("detokenize", str(p))
+    assert back.exit_code == 0 and back.stdout.count("make_wall") == 8
+
+
+def test_tokenize_ase_with_origin():
+    r = run("tokenize", str(GOLDEN / "base.ssl"), "--profile", "ase", "--origin", "-1,-1,0", "--json")
+    assert r.exit_code == 0
+    payload = json.loads(r.stdout)
+    assert payload["origin"] == [-1.0, -1.0, 0.0] and payload["tokens"][2] == 7
+    assert run("tokenize", str(GOLDEN / "base.ssl"), "--origin", "1,2").exit_code == 2
+
+
+def test_tokenize_error_is_located():
+    wall = "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=40.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    r = run("tokenize", "-", "--profile", "ase", "--json", input=wall)
+    assert r.exit_code == 1 and "make_wall 0 (line 1): b_x=40.0 is outside the ase range" in r.stderr
+
+
+def test_detokenize_rejects_bad_json_and_other_languages(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text("{not json")
+    r = run("detokenize", str(p))
+    assert r.exit_code == 1 and "expected JSON" in r.stderr
+    p.write_text(json.dumps({"tokens": [1, 3], "language": "0" * 64}))
+    r = run("detokenize", str(p))
+    assert r.exit_code == 1 and "another language" in r.stderr
+    p.write_text(json.dumps({"tokens": [1, 2, 5, 3]}))
+    r = run("detokenize", str(p))
+    assert r.exit_code == 1 and "needs 8 value tokens" in r.stderr
+
+
+def test_corpus_refuses_to_overwrite(tmp_path):
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "a.ssl").write_text((GOLDEN / "base.ssl").read_text())
+    out = tmp_path / "c.npz"
+    assert run("tokenize", str(tmp_path / "in"), "-o", str(out)).exit_code == 0
+    r = run("tokenize", str(tmp_path / "in"), "-o", str(out))
+    assert r.exit_code == 1 and "--force" in r.stderr
+    assert run("tokenize", str(tmp_path / "in"), "-o", str(out), "--force").exit_code == 0
+
+
+def test_commands_and_grammar_are_generated_from_declarations():
+    r = run("commands", "--ext", "pillar")
+    assert r.exit_code == 0 and "make_pillar [pillar]" in r.stdout and "one of round | square" in r.stdout
+    d = json.loads(run("commands", "--json").stdout)
+    assert [c["name"] for c in d["commands"]] == ["make_wall", "make_door", "make_window", "make_bbox"]
+    g = run("grammar", "--ext", "prim").stdout
+    assert "make_prim:" in g and "%extend command: make_prim" in g
+    assert "prim" in run("extensions").stdout
+
+
+def test_user_extension_by_path():
+    lark = ROOT / "examples" / "stairs" / "stairs.lark"
+    house = ROOT / "examples" / "stairs" / "house.ssl"
+    assert run("check", "--ext", str(lark), str(house)).exit_code == 0
+    r = run("check", str(house))
+    assert r.exit_code == 1 and "unknown command 'make_stairs'" in r.stderr
+
+
+def test_help_describes_the_tool():
+    r = run("--help")
+    assert r.exit_code == 0
+    for word in ("check", "fmt", "tokenize", "detokenize", "commands", "grammar", "--ext"):
+        assert word in r.stdout
+
+
+@pytest.mark.parametrize("args", [["check", str(BAD / "nan.ssl")], ["fmt", str(BAD / "missing_comma.ssl")]])
+def test_console_script_never_prints_a_traceback(args):
+    p = subprocess.run([sys.executable, "-m", "sslang", *args], capture_output=True, text=True, check=False)
+    assert (p.returncode == 1 and "Traceback" not in p.stderr and ":2:" in p.stderr) or ":3:" in p.stderr

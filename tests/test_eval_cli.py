@@ -1,0 +1,131 @@
+"""``sslang eval``: files and folders, tables, JSON, plots, and bad inputs that must not crash."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from sslang.cli import main
+from sslang.metrics import evaluate_paths, pair_paths
+
+WALLS = [
+    "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0",
+    "make_wall, id=1, a_x=4.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=3.0, b_z=0.0, height=2.5, thickness=0.0",
+    "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, position_z=1.0, width=0.9, "
+    "height=2.0",
+    "make_bbox, id=3000, class=chair, position_x=1.0, position_y=1.0, position_z=0.5, angle_z=0.0, scale_x=0.5, "
+    "scale_y=0.5, scale_z=1.0",
+]
+GT = "\n".join(WALLS) + "\n"
+SHIFTED = GT.replace("a_x=0.0", "a_x=0.03").replace("b_x=4.0", "b_x=4.03").replace("a_x=4.0", "a_x=4.03")
+
+
+def run(*args: str) -> object:
+    return CliRunner().invoke(main, list(args))
+
+
+def test_two_files_print_the_tables(tmp_path):
+    (tmp_path / "gt.txt").write_text(GT)
+    (tmp_path / "pred.txt").write_text(GT)
+    r = run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"))
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    assert lines[0].split() == ["Layout", "(1", "scene)", "wall", "door", "mean"]
+    assert "F1 @ 5 cm" in r.output and "average F1 (16 thresholds)" in r.output
+    assert any(ln.startswith("chair") and ln.split()[1:5] == ["1", "1", "1.000", "1.000"] for ln in lines)
+
+
+def _ase(root: Path, scenes: dict[str, str | None]) -> Path:
+    for name, text in scenes.items():
+        if text is not None:
+            (root / name).mkdir(parents=True)
+            (root / name / "ase_scene_language.txt").write_text(text)
+    return root
+
+
+def test_folders_pair_by_scene_and_bad_predictions_count_as_empty(tmp_path):
+    gt = _ase(tmp_path / "gt", {"0": GT, "1": GT, "2": GT, "3": GT})
+    pred = _ase(tmp_path / "pred", {"0": GT, "1": "", "2": "make_wal, id=0\n", "3": None})
+    (tmp_path / "pred" / "99.txt").write_text(GT)  # no ground truth
+    r = run("eval", str(pred), str(gt), "--json")
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["scenes"] == 4
+    per = {s["name"]: s for s in data["per_scene"]}
+    assert per["0"]["layout_avg_f1"] == 1.0
+    assert per["1"]["layout_avg_f1"] == per["2"]["layout_avg_f1"] == per["3"]["layout_avg_f1"] == 0.0
+    assert data["layout"]["mean"]["avg_f1"] == pytest.approx(0.25)
+    text = " ".join(data["warnings"])
+    assert "1: " in text and "prediction empty" in text
+    assert "2: prediction unreadable, scored as empty" in text and ":1:1:" in text  # located
+    assert "3: prediction missing" in text and "have no ground truth" in text
+    assert "warning:" in r.stderr
+
+
+def test_flat_prediction_files_pair_with_ase_folders(tmp_path):
+    gt = _ase(tmp_path / "gt", {"a": GT, "b": GT})
+    (tmp_path / "pred").mkdir()
+    (tmp_path / "pred" / "a.txt").write_text(SHIFTED)
+    pairs, warnings = pair_paths(tmp_path / "pred", gt)
+    assert [(p.name, p.pred is not None) for p in pairs] == [("a", True), ("b", False)] and not warnings
+    s = evaluate_paths(tmp_path / "pred", gt).summary()["layout"]
+    i2, i5 = s["thresholds"].index(2), s["thresholds"].index(5)
+    assert s["classes"]["wall"]["f1"][i5] == 0.5 and s["classes"]["wall"]["f1"][i2] == 0.0
+
+
+def test_malformed_ground_truth_is_a_located_error(tmp_path):
+    (tmp_path / "gt.txt").write_text(GT + "make_door, id=1001, wall0_id=0, wall1_id=-1, position_x=abc\n")
+    (tmp_path / "pred.txt").write_text(GT)
+    r = run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"))
+    assert r.exit_code == 1
+    assert f"{tmp_path / 'gt.txt'}:5:" in r.stderr and "Traceback" not in r.output
+
+
+def test_missing_ground_truth_exits_1(tmp_path):
+    r = run("eval", str(tmp_path / "p.txt"), str(tmp_path / "nothing"))
+    assert r.exit_code == 1 and "no such file or folder" in r.stderr
+
+
+def test_lenient_keeps_the_good_lines_of_a_prediction(tmp_path):
+    (tmp_path / "gt.txt").write_text(GT)
+    (tmp_path / "pred.txt").write_text(GT + "make_wal, id=5\n")
+    strict = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json").stdout)
+    lenient = json.loads(
+        run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json", "--lenient").stdout
+    )
+    assert strict["layout"]["mean"]["avg_f1"] == 0.0
+    assert lenient["layout"]["mean"]["avg_f1"] == 1.0
+
+
+def test_plots_are_written(tmp_path):
+    gt = _ase(tmp_path / "gt", {"s0": GT, "s1": GT})
+    pred = _ase(tmp_path / "pred", {"s0": SHIFTED, "s1": GT})
+    r = run("eval", str(pred), str(gt), "--plots", str(tmp_path / "fig"), "--max-overlays", "1")
+    assert r.exit_code == 0, r.output
+    files = sorted(p.name for p in (tmp_path / "fig").iterdir())
+    assert files == ["f1_layout.png", "f1_objects.png", "overlay_s0.png"]
+    assert all((tmp_path / "fig" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in files)
+
+
+def test_fallback_overlay_draws_without_the_renderer(tmp_path, monkeypatch):
+    import sys
+
+    from sslang import load_language
+    from sslang.metrics.plots import plot_overlay
+
+    monkeypatch.setitem(sys.modules, "sslang.render", None)  # as if render.py did not exist
+    lang = load_language()
+    out = plot_overlay(lang.read(SHIFTED), lang.read(GT), tmp_path / "o.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_confidences_give_ap_in_the_table(tmp_path):
+    (tmp_path / "gt.txt").write_text(GT)
+    (tmp_path / "pred.txt").write_text(GT.replace("scale_z=1.0", "scale_z=1.0  # logp=-0.2"))
+    r = run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"))
+    assert r.exit_code == 0 and "AP@.25" in r.output
+    data = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json").stdout)
+    assert data["objects"]["ap"]["map"] == [1.0, 1.0]
