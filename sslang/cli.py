@@ -16,7 +16,8 @@ from pathlib import Path
 import click
 
 from .errors import SceneError, SslangError
-from .language import Language, available_extensions, load_language
+from .language import Language, available_extensions, load_language, pragma_extensions
+from .scene import Scene
 
 #: Subcommands that live in their own modules (one feature each), loaded on use.
 #: name -> "module:attribute" of a click.Command.
@@ -98,16 +99,47 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
     return out
 
 
-def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False):
-    """Read a scene file, or print its diagnostics and exit 1."""
+def file_language(lang: Language, text: str, path: Path | None = None) -> Language:
+    """``lang`` plus the extensions the file names in a ``# ext: ...`` comment
+    (``.lark`` paths there are relative to the file)."""
+    extra = []
+    for e in pragma_extensions(text):
+        if e.endswith(".lark") and path is not None and not Path(e).is_absolute():
+            e = str(path.parent / e)
+        if e not in lang.extensions and Path(e).stem not in lang.extensions:
+            extra.append(e)
+    return language_of((*_selection(lang), *extra)) if extra else lang
+
+
+def _selection(lang: Language) -> tuple[str, ...]:
+    # Extensions loaded by path are named by their stem; reload them by their file.
+    files = {
+        f.extension: f.name
+        for f in lang.fragments
+        if f.extension and f.name.endswith(".lark") and not f.name.startswith("extensions/")
+    }
+    return tuple(files.get(e, e) for e in lang.extensions)
+
+
+def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
+    """Read a scene file (``-`` for stdin) with ``lang`` and the extensions the file names
+    in a ``# ext: ...`` comment, or print its diagnostics and exit 1."""
     try:
         if str(path) == "-":
-            return lang.read(sys.stdin.read(), "<stdin>", lenient=lenient)
-        return lang.read_file(path, lenient=lenient)
+            text, name = sys.stdin.read(), "<stdin>"
+        else:
+            data = Path(path).read_bytes()
+            try:
+                text, name = data.decode("utf-8"), str(path)
+            except UnicodeDecodeError:
+                return lang.read_file(path, lenient=lenient)  # raises the located decoding error
+        where = None if name == "<stdin>" else Path(path)
+        return file_language(lang, text, where).read(text, name, lenient=lenient)
     except SceneError as e:
         fail(str(e))
     except OSError as e:
         fail(f"{path}: {e.strerror or e}")
+    raise AssertionError("unreachable")
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -123,7 +155,8 @@ def main() -> None:
     Every command is declared once in a .lark file; the reader, writer,
     tokenizers (and the rest of the toolchain) derive from the declarations.
     Select extensions with --ext (prim, curved_wall, wall_prim, door_state,
-    pillar, or a path to your own .lark file).
+    pillar, or a path to your own .lark file); a scene file may also name the
+    extensions it needs in a leading comment: "# ext: prim door_state".
 
     \b
     Examples:
@@ -153,7 +186,13 @@ def check(paths: tuple[str, ...], lenient: bool, quiet: bool, as_json: bool, ext
     n_entities = 0
     for f in files:
         try:
-            scene = lang.read_file(f, lenient=lenient)
+            data = f.read_bytes()
+            try:
+                text = data.decode("utf-8")
+            except UnicodeDecodeError:
+                scene = lang.read_file(f, lenient=lenient)  # raises the located decoding error
+            else:
+                scene = file_language(lang, text, f).read(text, str(f), lenient=lenient)
         except SceneError as e:
             bad += 1
             _report(e.diagnostics, as_json)

@@ -187,17 +187,44 @@ def available_extensions() -> dict[str, str]:
 
 @lru_cache(maxsize=1)
 def extension_commands() -> dict[str, str]:
-    """Commands declared by the known extensions, and the extension that declares each
-    (for "use --ext prim" hints when a file uses a command of an unselected extension)."""
+    """Commands (``make_x``) and parameters (``make_x.key``) declared by the known extensions,
+    and the extension that declares each: for "select it with --ext prim" hints when a file
+    uses a command or a key of an extension that is not selected."""
     out: dict[str, str] = {}
     for name in available_extensions():
         try:
             text = _extension_fragment(name).text
         except SslangError:
             continue
-        for m in re.finditer(r"^(make_\w+)\s*:", text, re.M):
-            out.setdefault(m.group(1), name)
+        for m in re.finditer(r"^(%override\s+)?(make_\w+)\s*:(.*)$", text, re.M):
+            if not m.group(1):
+                out.setdefault(m.group(2), name)
+            for key in re.findall(r'(?:arg|opt)\{"(\w+)"', m.group(3)):
+                out.setdefault(f"{m.group(2)}.{key}", name)
     return out
+
+
+_PRAGMA = re.compile(r"#\s*ext:\s*([\w\s./\\-]*)")
+
+
+def pragma_extensions(text: str) -> tuple[str, ...]:
+    """Extensions a scene file names in a leading comment, ``# ext: prim door_state``.
+
+    Only comment lines before the first command count.
+
+    >>> pragma_extensions("# ext: prim door_state\\nmake_wall, id=0")
+    ('prim', 'door_state')
+    """
+    for line in text.splitlines():
+        s = line.strip()
+        if not s:
+            continue
+        if not s.startswith("#"):
+            break
+        m = _PRAGMA.match(s)
+        if m:
+            return tuple(m.group(1).split())
+    return ()
 
 
 def _extension_fragment(name: str) -> Fragment:

@@ -46,6 +46,7 @@ class _FastLine:
 
     decl: CommandDecl
     regex: re.Pattern[str]
+    lines: re.Pattern[str]  # the same, anchored at line starts and ends, for findall over joined lines
     converters: tuple  # one per parameter: text (or None when absent) -> value
     range_checks: tuple[tuple[int, float, float], ...]  # (index, min, max) of reals and integers
     labels: tuple[tuple[int, frozenset[str]], ...]  # (index, vocabulary) of class labels (unknown: a warning)
@@ -62,7 +63,8 @@ def _fast_line(decl: CommandDecl) -> _FastLine:
         if p.optional:
             parts.append(f"(?:, {re.escape(p.key)}={group})?")
             conv, default = p.type.convert, p.default
-            converters.append(lambda t, _c=conv, _d=default: _d if t is None else _c(t))
+            # findall gives "" (fullmatch None) for an absent optional group
+            converters.append(lambda t, _c=conv, _d=default: _c(t) if t else _d)
         else:
             parts.append(f", {re.escape(p.key)}={group}")
             converters.append(p.type.convert)
@@ -79,6 +81,7 @@ def _fast_line(decl: CommandDecl) -> _FastLine:
     return _FastLine(
         decl,
         re.compile("".join(parts)),
+        re.compile("^" + "".join(parts) + "$", re.M),
         tuple(converters),
         ranges,
         labels,
@@ -129,29 +132,28 @@ class Reader:
         diags: list[Diagnostic] = []
         general: list[Entity] = []
         comments: list[tuple[int, str]] = []  # (line number, text) until entities are placed
-        # Pass 1, per line: only the match. Lines that match their command's canonical
-        # pattern are collected per command; everything else takes the general path.
-        buckets: dict[str, list] = {name: [] for name in fast}
-        matchers = {name: (f.regex.fullmatch, buckets[name].append) for name, f in fast.items()}
-        missing = (None, None)
+        # Pass 1, per line: only sort lines by their command word.
+        buckets: dict[str, tuple[list[int], list[str]]] = {name: ([], []) for name in fast}
         for number, line in enumerate(lines, 1):
-            fullmatch, keep = matchers.get(line[: line.find(",")], missing)
-            m = fullmatch(line) if fullmatch is not None else None
-            if m is None:
+            bucket = buckets.get(line[: line.find(",")])
+            if bucket is None:
                 e = self._general(line, number, filename, diags, comments, lenient)
                 if e is not None:
                     general.append(e)
             else:
-                keep((number, m))
-        # Pass 2, per command: convert and range-check whole columns at C speed.
-        entities = general
+                bucket[0].append(number)
+                bucket[1].append(line)
+        # Pass 2, per command: match, convert and range-check whole columns at C speed.
         self._spill = general  # lines the column pass hands back to the general path
-        for name, bucket in buckets.items():
-            if bucket:
-                entities.extend(self._columns(fast[name], bucket, filename, diags, lenient))
-        if len(entities) > len(general) or general:
-            entities.sort(key=_line_of)
-        self._check_scene(entities, filename, diags, lenient)
+        groups = {
+            name: self._columns(fast[name], numbers, texts, filename, diags, lenient)
+            for name, (numbers, texts) in buckets.items()
+            if numbers
+        }
+        entities = _in_file_order(groups, general)
+        for e in general:
+            groups.setdefault(e.decl.name, []).append(e)
+        self._check_scene(entities, groups, filename, diags, lenient)
         errors = [d for d in diags if d.severity == "error"]
         if errors:
             errors.sort(key=_diag_order)
@@ -169,26 +171,32 @@ class Reader:
         )
 
     def _columns(
-        self, f: _FastLine, bucket: list, filename: str, diags: list[Diagnostic], lenient: bool
+        self, f: _FastLine, numbers: list[int], texts: list[str], filename: str, diags: list[Diagnostic], lenient: bool
     ) -> list[Entity]:
-        columns = list(zip(*map(_groups, map(_second, bucket)), strict=True))
+        # One findall over the command's lines joined: the pattern is anchored to
+        # line starts and ends, so as many rows as lines means every line matched.
+        rows = f.lines.findall("\n".join(texts))
+        if len(rows) != len(texts) or not rows or not isinstance(rows[0], tuple):
+            rows, numbers, texts = self._match_lines(f, numbers, texts, filename, diags, lenient)
+            if not rows:
+                return []
+        columns = list(zip(*rows, strict=True))
         try:
             values = [list(map(conv, col)) for conv, col in zip(f.converters, columns, strict=True)]
         except ValueError:
             # A value the loose pattern let through but the grammar rejects ("+1", "1.2.3"):
             # such lines go to the diagnosing path, the rest stay fast.
-            good = []
-            for number, m in bucket:
+            good_n, good_t = [], []
+            for number, text, row in zip(numbers, texts, rows, strict=True):
                 try:
-                    [conv(g) for conv, g in zip(f.converters, m.groups(), strict=True) if g is not None]
-                    good.append((number, m))
+                    [conv(g) for conv, g in zip(f.converters, row, strict=True) if g]
+                    good_n.append(number)
+                    good_t.append(text)
                 except ValueError:
-                    e = self._general(m.string, number, filename, diags, [], lenient)
+                    e = self._general(text, number, filename, diags, [], lenient)
                     if e is not None:
                         self._spill.append(e)
-            return self._columns(f, good, filename, diags, lenient) if good else []
-        numbers = [n for n, _ in bucket]
-        matches = [m for _, m in bucket]
+            return self._columns(f, good_n, good_t, filename, diags, lenient) if good_n else []
         bad: set[int] = set()
         for i, lo, hi in f.range_checks:
             col = values[i]
@@ -201,10 +209,10 @@ class Reader:
         decl = f.decl
         if f.optional:
             opt = [(j, p.key) for j, p in enumerate(decl.params) if p.optional]
-            explicit = [frozenset(k for j, k in opt if columns[j][r] is not None) for r in range(len(rows))]
+            explicit = [frozenset(k for j, k in opt if columns[j][r]) for r in range(len(rows))]
+            out = list(map(Entity, repeat(decl), rows, numbers, texts, explicit))
         else:
-            explicit = [None] * len(rows)
-        out = list(map(Entity, repeat(decl), rows, numbers, map(_string, matches), explicit))
+            out = list(map(Entity, repeat(decl), rows, numbers, texts))
         if bad:
             keep = []
             for r, e in enumerate(out):
@@ -214,6 +222,23 @@ class Reader:
         return out
 
     # -- value and scene checks ---------------------------------------------
+    def _match_lines(
+        self, f: _FastLine, numbers: list[int], texts: list[str], filename: str, diags: list[Diagnostic], lenient: bool
+    ) -> tuple[list[tuple], list[int], list[str]]:
+        """Rows of the lines the fast pattern matches; the others go to the general path."""
+        rows, good_n, good_t = [], [], []
+        for number, text in zip(numbers, texts, strict=True):
+            m = f.regex.fullmatch(text)
+            if m is None:
+                e = self._general(text, number, filename, diags, [], lenient)
+                if e is not None:
+                    self._spill.append(e)
+            else:
+                rows.append(m.groups())
+                good_n.append(number)
+                good_t.append(text)
+        return rows, good_n, good_t
+
     def _check_values(self, e: Entity, filename: str, diags: list[Diagnostic], lenient: bool) -> bool:
         ok = True
         for p, v in zip(e.decl.params, e.values, strict=True):
@@ -237,14 +262,17 @@ class Reader:
                 )
         return ok or not lenient
 
-    def _check_scene(self, entities: list[Entity], filename: str, diags: list[Diagnostic], lenient: bool) -> None:
+    def _check_scene(
+        self,
+        entities: list[Entity],
+        rows: dict[str, list[Entity]],
+        filename: str,
+        diags: list[Diagnostic],
+        lenient: bool,
+    ) -> None:
+        """Duplicate ids and dangling references; ``rows`` holds the entities of each command."""
         fast = self._fast
-        names = list(map(_name_of, entities))
-        rows: dict[str, list[Entity]] = {}
         ids: dict[str, set] = {name: set() for name in fast}
-        for name, f in fast.items():
-            if f.ident >= 0 or f.refs:
-                rows[name] = [e for e, n in zip(entities, names, strict=True) if n == name]
         dropped: set[int] = set()
         for name, group in rows.items():
             f = fast[name]
@@ -358,8 +386,14 @@ class Reader:
             key_col = at + len(key_text) - len(key_text.lstrip()) + 1
             value_col = at + len(key_text) + 1 + len(value_text) - len(value_text.lstrip()) + 1
             if key not in decl._index:
-                hint = suggest(key, list(decl._index))
-                err(key_col, f"unknown key '{key}' for {name}", hint or "keys: " + ", ".join(decl.keys))
+                from .language import extension_commands
+
+                ext = extension_commands().get(f"{name}.{key}")
+                if ext is not None and ext not in self.language.extensions:
+                    hint = f"{name} {key}= is declared by the extension '{ext}': select it with --ext {ext}"
+                else:
+                    hint = suggest(key, list(decl._index)) or "keys: " + ", ".join(decl.keys)
+                err(key_col, f"unknown key '{key}' for {name}", hint)
                 continue
             i = decl.index(key)
             p = decl.params[i]
@@ -454,12 +488,20 @@ class Reader:
         diags.append(_diag(filename, number, 1, "syntax error", raw, lenient))
 
 
-_groups = re.Match.groups
-_second = itemgetter(1)
-_string = attrgetter("string")
 _line_of = attrgetter("line")
-_name_of = attrgetter("decl.name")
 _values_of = attrgetter("values")
+
+
+def _in_file_order(groups: dict[str, list[Entity]], general: list[Entity]) -> list[Entity]:
+    """All entities by line. Real files list each command in one block, so usually
+    concatenating the blocks already gives file order and no sort is needed."""
+    blocks = sorted((g for g in groups.values() if g), key=lambda g: g[0].line)
+    out = [e for g in blocks for e in g] if len(blocks) > 1 else (list(blocks[0]) if blocks else [])
+    in_order = all(a[-1].line < b[0].line for a, b in zip(blocks, blocks[1:], strict=False))
+    if general or not in_order:
+        out.extend(general)
+        out.sort(key=_line_of)
+    return out
 
 
 def _diag_order(d: Diagnostic) -> tuple[int, int]:

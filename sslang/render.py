@@ -339,6 +339,8 @@ def render_3d(
     ax = fig.add_subplot(projection="3d")
     light = np.array([0.3, -0.5, 0.8])
     light /= np.linalg.norm(light)
+    el, az = np.radians(elev), np.radians(azim)
+    eye = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for node in model.nodes.values():
@@ -348,6 +350,9 @@ def render_3d(
         normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         norm = np.linalg.norm(normals, axis=1, keepdims=True)
         normals = normals / np.where(norm > 0, norm, 1)
+        # Back faces drawn over front ones are matplotlib's worst artefact: cull them.
+        front = normals @ eye > 0
+        tris, normals = tris[front], normals[front]
         shade = 0.55 + 0.45 * np.clip(normals @ light, 0, 1)
         base = np.asarray(node.color[:3]) / 255
         alpha = node.color[3] / 255

@@ -140,12 +140,25 @@ def test_commands_and_grammar_are_generated_from_declarations():
     assert "prim" in run("extensions").stdout
 
 
-def test_user_extension_by_path():
+def test_user_extension_by_path(tmp_path):
     lark = ROOT / "examples" / "stairs" / "stairs.lark"
     house = ROOT / "examples" / "stairs" / "house.ssl"
-    assert run("check", "--ext", str(lark), str(house)).exit_code == 0
-    r = run("check", str(house))
+    assert run("check", str(house)).exit_code == 0  # its "# ext: stairs.lark" comment selects the extension
+    bare = tmp_path / "house.ssl"
+    bare.write_text("\n".join(ln for ln in house.read_text().splitlines() if not ln.startswith("# ext:")))
+    r = run("check", str(bare))
     assert r.exit_code == 1 and "unknown command 'make_stairs'" in r.stderr
+    assert run("check", "--ext", str(lark), str(bare)).exit_code == 0
+
+
+def test_pragma_selects_extensions_and_missing_extension_hints():
+    assert run("check", str(ROOT / "examples" / "extensions.ssl")).exit_code == 0
+    door = ("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+            "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, position_z=1.0, "
+            "width=0.9, height=2.0, open_degree=0.5\n")
+    r = run("fmt", "-", input=door)
+    assert r.exit_code == 1 and "select it with --ext door_state" in r.stderr
+    assert run("fmt", "-", input="# ext: door_state\n" + door).exit_code == 0
 
 
 def test_help_describes_the_tool():
