@@ -54,7 +54,7 @@ def plain_reader(text: str) -> list:
     return out
 
 
-def _best(fn, repeat: int) -> float:  # noqa: ANN001
+def _best(fn, repeat: int) -> float:
     times = []
     for _ in range(repeat):
         t = time.perf_counter()
@@ -76,20 +76,34 @@ def run(quick: bool = False) -> list[dict]:
         ours_t.append(_best(lambda: [lang.read(t) for t in texts], 1))
     plain_s, ours_s = min(plain_t), min(ours_t)
     mb = size / 1e6
-    rows.append({"benchmark": f"read+validate ({source}, {mb:.1f} MB)", "metric": "throughput",
-                 "value": mb / ours_s, "unit": "MB/s", "baseline": f"plain split reader {mb / plain_s:.1f} MB/s",
-                 "ratio": plain_s / ours_s})
+    rows.append(
+        {
+            "benchmark": f"read+validate ({source}, {mb:.1f} MB)",
+            "metric": "throughput",
+            "value": mb / ours_s,
+            "unit": "MB/s",
+            "baseline": f"plain split reader {mb / plain_s:.1f} MB/s",
+            "ratio": plain_s / ours_s,
+        }
+    )
     scenes = [lang.read(t) for t in texts[: max(1, len(texts) // (8 if quick else 2))]]
     for profile in ("native", "ase"):
         tok = lang.tokenizer(profile)
         n_tokens = sum(len(tok.tokenize(s)) for s in scenes)
         secs = _best(lambda tok=tok: [tok.tokenize(s) for s in scenes], repeat)
-        rows.append({"benchmark": f"tokenize ({profile})", "metric": "throughput", "value": n_tokens / secs,
-                     "unit": "tokens/s"})
+        rows.append(
+            {"benchmark": f"tokenize ({profile})", "metric": "throughput", "value": n_tokens / secs, "unit": "tokens/s"}
+        )
         seqs = [tok.tokenize(s).tokens for s in scenes]
-        secs = _best(lambda tok=tok: [tok.detokenize(t) for t in seqs], repeat)
-        rows.append({"benchmark": f"detokenize ({profile})", "metric": "throughput", "value": n_tokens / secs,
-                     "unit": "tokens/s"})
+        secs = _best(lambda tok=tok, seqs=seqs: [tok.detokenize(t) for t in seqs], repeat)
+        rows.append(
+            {
+                "benchmark": f"detokenize ({profile})",
+                "metric": "throughput",
+                "value": n_tokens / secs,
+                "unit": "tokens/s",
+            }
+        )
     for name, exts in (("base", ()), ("base + 5 extensions", ALL)):
         frags = _base_fragments() + [_extension_fragment(e) for e in exts]
         times = []
@@ -97,8 +111,14 @@ def run(quick: bool = False) -> list[dict]:
             t = time.perf_counter()
             build_language(frags)
             times.append(time.perf_counter() - t)
-        rows.append({"benchmark": f"Language build ({name})", "metric": "median time",
-                     "value": statistics.median(times) * 1e3, "unit": "ms"})
+        rows.append(
+            {
+                "benchmark": f"Language build ({name})",
+                "metric": "median time",
+                "value": statistics.median(times) * 1e3,
+                "unit": "ms",
+            }
+        )
     return rows
 
 

@@ -1,1 +1,4 @@
-"""Extensions of the SceneScript language shipped with sslang: one .lark declaration each, and an optional .py module beside it."""
+"""Extensions of the SceneScript language shipped with sslang.
+
+One .lark declaration each, and an optional .py module beside it (geometry, sampler).
+"""

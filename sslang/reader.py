@@ -22,7 +22,7 @@ from __future__ import annotations
 import re
 from bisect import bisect_left
 from dataclasses import dataclass
-from itertools import repeat
+from itertools import pairwise, repeat
 from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -497,7 +497,7 @@ def _in_file_order(groups: dict[str, list[Entity]], general: list[Entity]) -> li
     concatenating the blocks already gives file order and no sort is needed."""
     blocks = sorted((g for g in groups.values() if g), key=lambda g: g[0].line)
     out = [e for g in blocks for e in g] if len(blocks) > 1 else (list(blocks[0]) if blocks else [])
-    in_order = all(a[-1].line < b[0].line for a, b in zip(blocks, blocks[1:], strict=False))
+    in_order = all(a[-1].line < b[0].line for a, b in pairwise(blocks))
     if general or not in_order:
         out.extend(general)
         out.sort(key=_line_of)

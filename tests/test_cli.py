@@ -153,9 +153,11 @@ def test_user_extension_by_path(tmp_path):
 
 def test_pragma_selects_extensions_and_missing_extension_hints():
     assert run("check", str(ROOT / "examples" / "extensions.ssl")).exit_code == 0
-    door = ("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
-            "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, position_z=1.0, "
-            "width=0.9, height=2.0, open_degree=0.5\n")
+    door = (
+        "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+        "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, position_z=1.0, "
+        "width=0.9, height=2.0, open_degree=0.5\n"
+    )
     r = run("fmt", "-", input=door)
     assert r.exit_code == 1 and "select it with --ext door_state" in r.stderr
     assert run("fmt", "-", input="# ext: door_state\n" + door).exit_code == 0

@@ -115,3 +115,26 @@ def test_grammar_text_is_the_merged_declarations(full):
     assert full.lark.parse(
         "make_pillar, id=4000, shape=round, position_x=1.0, position_y=1.0, position_z=0.0, width=0.3, height=2.5\n"
     )
+
+
+def test_extension_packages_are_discovered_through_entry_points(tmp_path, monkeypatch):
+    # A third-party package: a module with its declaration beside it, registered in the
+    # "sslang.extensions" entry-point group of an installed distribution.
+    pkg = tmp_path / "sslang_shelves"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "shelf.py").write_text("GEOMETRY = {}\n")
+    (pkg / "shelf.lark").write_text(
+        '%extend command: make_shelf\nmake_shelf: "make_shelf" arg{"id", ident{"7000"}} arg{"depth", size}\n'
+    )
+    dist = tmp_path / "sslang_shelves-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: sslang-shelves\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[sslang.extensions]\nshelf = sslang_shelves.shelf\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from sslang.language import available_extensions
+
+    assert "shelf" in available_extensions()
+    lang = load_language(["shelf"])
+    assert "make_shelf" in lang.commands and lang.modules["shelf"] == "sslang_shelves.shelf"
+    assert lang.read("make_shelf, id=7000, depth=0.3")[0]["depth"] == 0.3
