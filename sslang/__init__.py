@@ -14,6 +14,20 @@ from .language import Language, available_extensions, load_language
 from .scene import Entity, Scene
 from .writer import write_entity, write_scene
 
+
+def __getattr__(name: str):  # noqa: ANN202
+    # The decoding API, imported on first use (sslang.decoding needs torch at call time only).
+    if name == "build_automaton":
+        from .automaton import build_automaton
+
+        return build_automaton
+    if name in ("decode", "Sampling"):
+        from . import decoding
+
+        return getattr(decoding, name)
+    raise AttributeError(f"module 'sslang' has no attribute {name!r}")
+
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -28,6 +42,9 @@ __all__ = [
     "SslangError",
     "TokenizeError",
     "available_extensions",
+    "build_automaton",
+    "decode",
+    "Sampling",
     "load_language",
     "write_entity",
     "write_scene",

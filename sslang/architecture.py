@@ -46,14 +46,20 @@ def wall(e: Entity, ctx: Context) -> list[Part]:
         ctx.warn(e, "zero-height wall; skipped", "height")
         return []
     a, b = f.a, f.b
-    ext_a = f.thickness / 2 if ctx.joint_count(*a) > 1 else 0.0
-    ext_b = f.thickness / 2 if ctx.joint_count(*b) > 1 else 0.0
+    inside = ctx.options.wall_alignment == "inside"
+    # Centred walls grow by half their thickness at a joint; inside-aligned ones by all of it,
+    # which also closes the outer corner where two of them meet.
+    grow = f.thickness if inside else f.thickness / 2
+    ext_a = grow if ctx.joint_count(*a) > 1 else 0.0
+    ext_b = grow if ctx.joint_count(*b) > 1 else 0.0
     # Order the ends so a wall written b→a is the same part (duplicates then merge).
     if (b[0], b[1]) < (a[0], a[1]):
         a, b, ext_a, ext_b = b, a, ext_b, ext_a
     u = (b - a) / f.length
     start, end = a - u * ext_a, b + u * ext_b
     mid = (start + end) / 2
+    if inside:
+        mid = mid + ctx.outward(e) * (f.thickness / 2)
     return [
         box((mid[0], mid[1], f.z0 + f.height / 2), (f.length + ext_a + ext_b, f.thickness, f.height), frame_matrix(u))
     ]
@@ -76,6 +82,8 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
     p = np.array([e["position_x"], e["position_y"]], dtype=float)
     zc = float(e["position_z"])
     margin = ctx.options.cutter_margin
+    # An inside-aligned wall lies on one side of its line: the cutter reaches through either side.
+    reach = 2 if ctx.options.wall_alignment == "inside" else 1
     cutters: list[Part] = []
     frame = None
     for wid in ids:
@@ -106,9 +114,9 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
             top = f.z0 + f.height + margin
         c = f.a + f.u * s
         cutters.append(
-            box((c[0], c[1], (bot + top) / 2), (w, f.thickness + 2 * margin, top - bot), frame_matrix(f.u)).cut_from(
-                "make_wall", wid
-            )
+            box(
+                (c[0], c[1], (bot + top) / 2), (w, reach * f.thickness + 2 * margin, top - bot), frame_matrix(f.u)
+            ).cut_from("make_wall", wid)
         )
     if frame is None:
         return cutters, None

@@ -64,7 +64,16 @@ if TYPE_CHECKING:
 __all__ = ["Automaton", "BatchState", "Cursor", "StateInfo", "build_automaton"]
 
 # State kinds.
-INIT, START, PART, COMMAND, FIELD, STOP, PAD, REJECT = "init", "start", "part", "command", "field", "stop", "pad", "reject"
+INIT, START, PART, COMMAND, FIELD, STOP, PAD, REJECT = (
+    "init",
+    "start",
+    "part",
+    "command",
+    "field",
+    "stop",
+    "pad",
+    "reject",
+)
 
 
 @dataclass(frozen=True)
@@ -81,7 +90,9 @@ class StateInfo:
     expects: Field | None = None
 
 
-def build_automaton(language: Language, profile: str = "native", *, ordered: bool = True, **options: object) -> Automaton:
+def build_automaton(
+    language: Language, profile: str = "native", *, ordered: bool = True, **options: object
+) -> Automaton:
     """The automaton of ``language.tokenizer(profile, **options)``, cached by the language hash.
 
     ``ordered`` (default True) keeps commands in the tokenizer's emission order; with False any
@@ -118,7 +129,7 @@ class Automaton:
         tok = self.tokenizer = tokenizer
         self.language = tokenizer.language
         self.ordered = ordered
-        self.vocab_size = v = tok.vocab_size
+        self.vocab_size = tok.vocab_size
         self.max_length = tok.max_length
         self._names = _token_names(tok)
         cmds = tok.commands
@@ -128,8 +139,11 @@ class Automaton:
         # Commands whose reference may not be empty need an entity of the target first (flags), and
         # tokenized references need the count of their target (registers, one column per target).
         self.required = {
-            c: frozenset(p.type.command for p in self.language.commands[c].params
-                         if isinstance(p.type, Ref) and p.type.none is None)  # type: ignore[attr-defined]
+            c: frozenset(
+                p.type.command
+                for p in self.language.commands[c].params
+                if isinstance(p.type, Ref) and p.type.none is None
+            )  # type: ignore[attr-defined]
             for c in cmds
         }
         flagged = [c for c in cmds if any(c in r for r in self.required.values())]
@@ -436,12 +450,17 @@ class Automaton:
         tok = self.tokenizer
         order = list(tok.commands)
         if self.ordered and info.command and order.index(d) < order.index(info.command):
-            return (f"{d} cannot follow {info.command}: the {tok.profile} profile emits commands in the order "
-                    + ", ".join(order))
+            return (
+                f"{d} cannot follow {info.command}: the {tok.profile} profile emits commands in the order "
+                + ", ".join(order)
+            )
         have = {c for c, b in self._flag_bit.items() if info.flags & b}
         for target in sorted(self.required[d] - have):
-            keys = [p.key for p in self.language.commands[d].params
-                    if isinstance(p.type, Ref) and p.type.command == target and p.type.none is None]  # type: ignore[attr-defined]
+            keys = [
+                p.key
+                for p in self.language.commands[d].params
+                if isinstance(p.type, Ref) and p.type.command == target and p.type.none is None
+            ]  # type: ignore[attr-defined]
             return f"{d} needs a {target} before it ({', '.join(keys)} names one)"
         return ""
 
@@ -486,7 +505,9 @@ class Automaton:
         """
         caps = np.broadcast_to(np.asarray(self.max_length if max_length is None else max_length), (batch_size,))
         if caps.min(initial=2) < 2 or caps.max(initial=2) > self.max_length:
-            raise ValueError(f"max_length must be in [2, {self.max_length}] (START and STOP), got {caps.min()}..{caps.max()}")
+            raise ValueError(
+                f"max_length must be in [2, {self.max_length}] (START and STOP), got {caps.min()}..{caps.max()}"
+            )
         t = self.tables(backend, device)
         state = np.full(batch_size, self.start_state, dtype=np.int64)
         remaining = caps.astype(np.int64) - 1
@@ -513,16 +534,15 @@ def _token_names(tok: Tokenizer) -> list[str]:
 class _SpanFinder:
     """The value tokens of a field that decode to a value its declaration accepts, as [lo, hi).
 
-    The tokenizer's own decoder is the judge: a field's nominal span may be wider than what decodes
-    (ase enums, labels and integers use all 640 bins; a native real range that is not a whole number
-    of steps has a last step past its maximum). Decoding is monotone, so the valid set is an interval
+    The tokenizer's own decoder (``decode_value``) and the declaration's range are the judge: a
+    field's span can be wider than what its declaration accepts when a profile's ranges are
+    configured wider than the declared ones. Decoding is monotone, so the valid set is an interval
     found by bisection; spans are memoized per value type.
     """
 
     def __init__(self, tok: Tokenizer):
         self.tok = tok
         self.memo: dict[tuple, tuple[int, int]] = {}
-        self.zero = np.zeros(3, dtype=np.float32)
 
     def __call__(self, f: Field) -> tuple[int, int]:
         if f.kind == "ref":
@@ -535,10 +555,7 @@ class _SpanFinder:
     def ok(self, f: Field, b: int) -> bool:
         t = f.param.type  # type: ignore[union-attr]
         try:
-            if self.tok.profile == "ase":
-                v = self.tok._unbin(f.param, b, self.zero)  # type: ignore[attr-defined]
-            else:
-                v = self.tok._decode(f, f.first_token + b, 0, {}, {})  # type: ignore[attr-defined]
+            v = self.tok.decode_value(f, f.first_token + b)
         except (TokenizeError, IndexError, ValueError):
             return False
         return t.check(v) == ""
@@ -588,8 +605,20 @@ class _Tables:
         if backend == "numpy":
             if dtype is not None:
                 bias = bias.astype(dtype)
-            return _Tables("numpy", None, a, a.next_state, a.row_index, a.ref_column, a.count_step,
-                           a.slot, a.done, a.rows, bias, a.forced)
+            return _Tables(
+                "numpy",
+                None,
+                a,
+                a.next_state,
+                a.row_index,
+                a.ref_column,
+                a.count_step,
+                a.slot,
+                a.done,
+                a.rows,
+                bias,
+                a.forced,
+            )
         if backend != "torch":
             raise ValueError(f"unknown backend '{backend}' (numpy or torch)")
         import torch
@@ -597,9 +626,21 @@ class _Tables:
         def t(x: np.ndarray, dt: object = torch.int64) -> Any:
             return torch.from_numpy(np.array(x)).to(device=device, dtype=dt)  # type: ignore[arg-type]
 
-        return _Tables("torch", torch.device(device) if device is not None else torch.device("cpu"), a,
-                       t(a.next_state), t(a.row_index), t(a.ref_column), t(a.count_step), t(a.slot),
-                       t(a.done, torch.bool), t(a.rows, torch.bool), t(bias, dtype or torch.float32), t(a.forced), torch)
+        return _Tables(
+            "torch",
+            torch.device(device) if device is not None else torch.device("cpu"),
+            a,
+            t(a.next_state),
+            t(a.row_index),
+            t(a.ref_column),
+            t(a.count_step),
+            t(a.slot),
+            t(a.done, torch.bool),
+            t(a.rows, torch.bool),
+            t(bias, dtype or torch.float32),
+            t(a.forced),
+            torch,
+        )
 
     def asarray(self, x: np.ndarray) -> Any:
         if self.torch is None:
@@ -675,8 +716,11 @@ class BatchState:
         if out is None:
             out = self._buffer
             if out is None or out.shape != logits.shape or out.dtype != logits.dtype:
-                out = self._buffer = (logits.new_empty(logits.shape) if t.torch is not None
-                                      else np.empty(logits.shape, dtype=logits.dtype))
+                out = self._buffer = (
+                    logits.new_empty(logits.shape)
+                    if t.torch is not None
+                    else np.empty(logits.shape, dtype=logits.dtype)
+                )
         if t.torch is not None:
             t.torch.index_select(bias, 0, self.row(), out=out)
             return out.add_(logits)

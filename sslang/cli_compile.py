@@ -138,7 +138,7 @@ def compile_command(
 
 
 @click.command("render")
-@click.argument("path", metavar="FILE")
+@click.argument("path", metavar="FILE|DIR")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Picture file (.png, .svg, .pdf).")
 @click.option("--view", type=click.Choice(["plan", "3d"]), default="plan", show_default=True)
 @click.option(
@@ -172,7 +172,8 @@ def render_command(
     strict: bool,
     exts: tuple[str, ...],
 ) -> None:
-    """Draw a scene: a floor plan (default) or a 3D view.
+    """Draw a scene: a floor plan (default) or a 3D view; a scene folder (ASE's, or one
+    that sslang synth wrote): its plan over its point cloud and trajectory.
 
     \b
     Examples:
@@ -180,12 +181,23 @@ def render_command(
       sslang render gt.ssl --compare pred.ssl -o compare.png
       sslang render scene.ssl --points semidense_points.csv.gz -o plan.png
       sslang render examples/apartment.ssl --view 3d -o view.png
+      sslang render data/scene_000000 -o scene.png
     """
     from . import render
 
     out = Path(output)
     _guard_output(path, out, force)
     lang = language_of(exts)
+    if Path(path).is_dir():
+        # an ASE scene folder (real or made by sslang synth): plan over its points and trajectory
+        if view != "plan" or compare or cloud:
+            raise click.UsageError("a scene folder draws as a floor plan (no --view 3d, --compare or --points)")
+        try:
+            render.render_folder(path, out, lang if exts else None, title=title)
+        except SslangError as e:
+            fail(str(e))
+        click.echo(f"{out}: plan", err=True)
+        return
     scene = read_or_exit(lang, path)
     try:
         if view == "3d":

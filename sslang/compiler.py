@@ -75,10 +75,16 @@ class CompileOptions:
     slab_thickness: float = 0.1  # m
     segments: int = 32  # facets of a cylinder
     strict: bool = False  # warnings about degenerate entities become errors
+    #: "center": a wall's solid is centred on its written line; "inside": it lies on the side
+    #: away from its room, so the face seen from the room is on the line (ASE's zero-thickness
+    #: walls, as a point cloud observes them; partitions 0.15 m apart then fill solid)
+    wall_alignment: str = "center"
 
     def __post_init__(self) -> None:
         if self.bbox_style not in ("solid", "wireframe", "none"):
             raise SslangError(f"bbox_style must be solid, wireframe or none (got {self.bbox_style!r})")
+        if self.wall_alignment not in ("center", "inside"):
+            raise SslangError(f"wall_alignment must be center or inside (got {self.wall_alignment!r})")
         for k in ("default_thickness", "cutter_margin", "leaf_thickness", "pane_thickness", "wire_width"):
             if not getattr(self, k) > 0:
                 raise SslangError(f"'{k}' must be > 0 (got {getattr(self, k)})")
@@ -224,10 +230,19 @@ class Context:
         return self._joints.get(_key(x, y), 0)
 
     def loops(self) -> list[list[tuple[Entity, bool]]]:
-        """Closed loops of straight walls: each a list of (wall, reversed) in order around the loop."""
+        """Closed loops of walls: each a list of (wall, reversed) in order around the loop.
+
+        A wall is any entity with a floor line a→b and a height (``make_wall``, and
+        extension walls such as ``make_curved_wall``, which count by their chord).
+        """
         if self._loops is None:
-            self._loops = _wall_loops(self.scene.of("make_wall"))
+            self._loops = _wall_loops([e for e in self.scene if _is_wall_like(e)])
         return self._loops
+
+    def outward(self, wall: Entity) -> np.ndarray:
+        """The unit floor normal of ``wall`` pointing away from its room (where an
+        ``inside``-aligned wall's solid lies)."""
+        return -self.room_side(wall)
 
     def room_side(self, wall: Entity) -> np.ndarray:
         """The unit floor normal of ``wall`` pointing into its room.
@@ -249,6 +264,13 @@ class Context:
         c = np.mean(np.asarray(pts, dtype=float), axis=0) if pts else f.a
         mid = (f.a + f.b) / 2
         return f.n if float(np.dot(c - mid, f.n)) >= 0 else -f.n
+
+
+_WALL_KEYS = ("a_x", "a_y", "b_x", "b_y", "height")
+
+
+def _is_wall_like(e: Entity) -> bool:
+    return all(e.decl.param(k) is not None for k in _WALL_KEYS)
 
 
 def _key(x: object, y: object) -> tuple[float, float]:

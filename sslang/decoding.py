@@ -32,6 +32,7 @@ True
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -214,7 +215,7 @@ def _collect(
         # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
         starts = np.flatnonzero(sl == tok.part_slot)
         bounds = np.append(starts, end)
-        out_e.append(np.array([lp[a:b].sum() for a, b in zip(bounds[:-1], bounds[1:], strict=True)], dtype=np.float64))
+        out_e.append(np.array([lp[a:b].sum() for a, b in itertools.pairwise(bounds)], dtype=np.float64))
         out_t.append(seq)
         out_s.append(sl)
         out_lp.append(lp)

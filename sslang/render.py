@@ -18,7 +18,6 @@ True
 
 from __future__ import annotations
 
-import gzip
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .ase import load_points
 from .errors import SslangError
 
 if TYPE_CHECKING:
@@ -34,12 +34,13 @@ if TYPE_CHECKING:
     from .compiler import CompiledScene
     from .scene import Scene
 
-__all__ = ["load_points", "plot_plan", "render_3d", "render_plan"]
+__all__ = ["load_points", "plot_plan", "render_3d", "render_folder", "render_plan"]
 
 WALL_FILL = "#b8b8b0"
 WALL_EDGE = "#3a3a3a"
 DOOR = "#8c5a2b"
 WINDOW = "#2b7bb9"
+TRAJECTORY = "#e6007e"
 #: Parts whose bottom is this far (m) above the floor are drawn dashed (beams, wall cabinets).
 OVERHEAD = 1.2
 #: Colours of the first and second scene in comparisons (ground truth, prediction).
@@ -212,42 +213,6 @@ def _as_list(got: object) -> list:
     return [got] if isinstance(got, Part) else list(got)  # type: ignore[arg-type]
 
 
-def load_points(path: str | Path) -> np.ndarray:
-    """A point cloud as an (N, 3) float array: PLY, XYZ (text), NPZ, or CSV / CSV.GZ with
-    ``px_world, py_world, pz_world`` columns (ASE's semidense points).
-
-    >>> import tempfile, pathlib
-    >>> p = pathlib.Path(tempfile.mkdtemp()) / "c.csv"
-    >>> _ = p.write_text("uid,px_world,py_world,pz_world\\n1,0.5,1.0,2.0\\n")
-    >>> load_points(p).tolist()
-    [[0.5, 1.0, 2.0]]
-    """
-    path = Path(path)
-    name = path.name.lower()
-    try:
-        if name.endswith(".ply"):
-            import trimesh
-
-            pts = np.asarray(trimesh.load(path, process=False).vertices)
-        elif name.endswith(".npz"):
-            with np.load(path) as z:
-                key = next((k for k in ("points", "xyz", "pts") if k in z), None) or next(
-                    k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3
-                )
-                pts = np.asarray(z[key])[:, :3]
-        elif name.endswith((".csv", ".csv.gz")):
-            opener = gzip.open if name.endswith(".gz") else open
-            with opener(path, "rt", encoding="utf-8") as fh:  # type: ignore[operator]
-                header = fh.readline().strip().split(",")
-                cols = [header.index(c) for c in ("px_world", "py_world", "pz_world")]
-                pts = np.loadtxt(fh, delimiter=",", usecols=cols, ndmin=2)
-        else:
-            pts = np.loadtxt(path, ndmin=2)[:, :3]
-    except (OSError, ValueError, StopIteration, KeyError) as e:
-        raise SslangError(f"{path}: cannot read a point cloud ({e})") from e
-    return np.asarray(pts, dtype=float).reshape(-1, 3)
-
-
 def _scale_bar(ax: Axes) -> None:
     x0, x1 = ax.get_xlim()
     y0, y1 = ax.get_ylim()
@@ -270,12 +235,14 @@ def render_plan(
     *,
     names: tuple[str, str] = ("ground truth", "prediction"),
     dpi: int = 150,
+    trajectory: np.ndarray | None = None,
 ) -> Path:
     """Write a floor-plan PNG of ``scene`` to ``out_path``; returns the path.
 
     ``compare``: a second scene drawn over the first in a second colour, the
     legend naming them ``names``. ``points``: an (N, 3) array or a file for
-    :func:`load_points`, drawn under the plan.
+    :func:`load_points`, drawn under the plan. ``trajectory``: (N, 2+) device
+    positions, drawn as a path from a circle (start) to a square (end).
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -286,8 +253,14 @@ def render_plan(
         pts = points if isinstance(points, np.ndarray) else load_points(points)  # type: ignore[arg-type]
         if len(pts) > 200_000:
             pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c="#7a7a7a", alpha=0.35, linewidths=0, zorder=1, rasterized=True)
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.3, c="#5a5a5a", alpha=0.4, linewidths=0, zorder=1, rasterized=True)
     handles = []
+    if trajectory is not None and len(trajectory):
+        tr = np.asarray(trajectory)
+        ax.plot(tr[:, 0], tr[:, 1], color=TRAJECTORY, lw=0.9, alpha=0.9, zorder=6)
+        ax.plot(*tr[0, :2], "o", color=TRAJECTORY, ms=5, zorder=7)
+        ax.plot(*tr[-1, :2], "s", color=TRAJECTORY, ms=5, zorder=7)
+        handles.append(Line2D([], [], color=TRAJECTORY, label="trajectory"))
     if compare is None:
         plot_plan(ax, scene)
         handles += [
@@ -375,3 +348,29 @@ def render_3d(
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+def render_folder(
+    folder: str | Path, out_path: str | Path, language: object = None, title: str | None = None, *, dpi: int = 150
+) -> Path:
+    """Floor plan of an ASE scene folder (real or ``sslang synth``'s) over its confident points and
+    its trajectory.
+
+    >>> import tempfile, pathlib
+    >>> from sslang.dataset import synthesize, scene_dir
+    >>> root = pathlib.Path(tempfile.mkdtemp()) / "d"
+    >>> _ = synthesize(root, 1, seed=2, points=False, progress=False)
+    >>> render_folder(scene_dir(root, 0), root / "p.png").stat().st_size > 1000
+    True
+    """
+    from .ase import load_scene_folder
+
+    f = load_scene_folder(folder, language)  # type: ignore[arg-type]
+    if f.scene is None:
+        raise SslangError(f"{folder}: no ase_scene_language.txt to draw")
+    pts = f.points.xyz if f.points is not None else None
+    traj = f.trajectory.positions if f.trajectory is not None else None
+    name = title or Path(folder).resolve().name
+    if f.points is not None:
+        name += f" ({len(f.points):,} points)"
+    return render_plan(f.scene, out_path, points=pts, title=name, dpi=dpi, trajectory=traj)

@@ -150,6 +150,11 @@ class Tokenizer:
         """Tokens (up to STOP; PAD after is ignored) → Scene. TokenizeError on an invalid sequence."""
         raise NotImplementedError
 
+    def decode_value(self, f: Field, token: int) -> object:
+        """The value one token of field ``f`` stands for (references: the ordinal, or None for NONE);
+        TokenizeError when the token does not decode."""
+        raise NotImplementedError
+
     def tokenize_batch(
         self, scenes: Sequence[Scene], origins: Sequence[Sequence[float] | None] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -366,12 +371,25 @@ class NativeTokenizer(Tokenizer):
             entities.append(Entity(decl, out))
         return Scene(entities, self.language, filename="<tokens>")
 
+    def decode_value(self, f: Field, token: int) -> object:
+        if f.kind == "ref":
+            if token == self.NONE and f.none_token is not None:
+                return None
+            if not f.first_token <= token < f.first_token + f.size:
+                raise TokenizeError(f"{f.describe()}; got {token}")
+            return token - f.first_token
+        if not f.first_token <= token < f.first_token + f.size:
+            raise TokenizeError(f"{f.describe()}; got {token}")
+        return self._decode(f, token, 0, {}, {})
+
     def _decode(self, f: Field, v: int, pos: int, axis: dict[str, float], ids: dict[str, list[int]]) -> object:
         t = f.param.type  # type: ignore[union-attr]
         b = v - f.first_token
         if f.kind == "real":
-            # Round away float noise so decoded values print as their step (2.45, not 2.4500000000000006).
-            return round(t.min + b * t.resolution + axis.get(t.axis, 0.0), 10) + 0.0  # type: ignore[attr-defined]
+            # Round away float noise so decoded values print as their step (2.45, not 2.4500000000000006);
+            # the top step of a range that is not a whole number of steps decodes to the maximum.
+            x = min(t.min + b * t.resolution, t.max)  # type: ignore[attr-defined]
+            return round(x + axis.get(t.axis, 0.0), 10) + 0.0  # type: ignore[attr-defined]
         if f.kind == "ref":
             if v == self.NONE:
                 return t.none  # type: ignore[attr-defined]
@@ -478,10 +496,21 @@ class AseTokenizer(Tokenizer):
             for p in decl.params:
                 if _is_id_param(p.key):
                     continue
-                kind = "label" if isinstance(p.type, Label) else "real" if isinstance(p.type, Real) else "integer"
-                if isinstance(p.type, Enum):
-                    kind = "enum"
-                fields.append(Field(c, p.key, param_type[(c, p.key)], self.NUM, num_bins, kind, param=p))
+                # Each field spans exactly the tokens that decode: all bins for reals,
+                # the values of an enumeration, the class list, the integers in range.
+                t = p.type
+                first, size = self.NUM, num_bins
+                if isinstance(t, Enum):
+                    kind, size = "enum", len(t.values)
+                elif isinstance(t, Label):
+                    kind, size = "label", len(self.classes)
+                elif isinstance(t, Real):
+                    kind = "real"
+                else:
+                    kind = "integer"
+                    lo = max(0, t.min)  # type: ignore[attr-defined]
+                    first, size = self.NUM + lo, max(0, min(num_bins - 1, t.max) - lo + 1)  # type: ignore[attr-defined]
+                fields.append(Field(c, p.key, param_type[(c, p.key)], first, size, kind, param=p))
             self.fields[c] = tuple(fields)
 
     def token_names(self) -> list[str]:
@@ -599,7 +628,7 @@ class AseTokenizer(Tokenizer):
         walls: list[Entity] = []
         for _pos, name, vals in self._split(tokens):
             decl = self.language.commands[name]
-            fields = {f.key: (f, v - self.NUM) for f, v in zip(self.fields[name], vals, strict=True)}
+            fields = {f.key: (f, v - self.NUM) for f, v in zip(self.fields[name], vals, strict=True)}  # bins
             out: list[object] = []
             for p in decl.params:
                 if p.key in fields:
@@ -617,6 +646,11 @@ class AseTokenizer(Tokenizer):
             if name == "make_wall":
                 walls.append(entities[-1])
         return Scene(self._assign_refs(entities, walls, ids), self.language, final_newline=False, filename="<tokens>")
+
+    def decode_value(self, f: Field, token: int) -> object:
+        if not f.first_token <= token < f.first_token + f.size:
+            raise TokenizeError(f"{f.describe()}; got {token}")
+        return self._unbin(f.param, token - self.NUM, np.zeros(3, dtype=np.float32))  # type: ignore[arg-type]
 
     def _unbin(self, p: Param, b: int, o: np.ndarray) -> object:
         t = p.type

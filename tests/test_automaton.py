@@ -132,9 +132,9 @@ def test_slots_follow_the_tokenizer(auto: Automaton) -> None:
 def test_ase_spans_are_what_decodes() -> None:
     a = automaton("all", "ase")
     tok = a.tokenizer
-    cls = [f for f in tok.fields["make_bbox"] if f.key == "class"][0]
+    cls = next(f for f in tok.fields["make_bbox"] if f.key == "class")
     assert a.spans["make_bbox"][0] == (tok.NUM, tok.NUM + len(tok.classes))
-    assert cls.size == 640  # nominal: the tokenizer would accept any bin here
+    assert cls.size == len(tok.classes)  # the tokenizer's field spans exactly what decodes
     prim = dict(zip([f.key for f in tok.fields["make_prim"]], a.spans["make_prim"], strict=True))
     assert prim["prim_num"] == (6, 6 + 64) and prim["class"] == (6, 8)
 
@@ -148,7 +148,12 @@ def test_commands_keep_the_emission_order() -> None:
     free = build_automaton(load_language(LANGS["all"]), "native", ordered=False)
     after = free.trace([1, 2, tok.command_token["make_bbox"]] + [tok.value_offset] * 8 + [tok.part])[-1]
     assert {c for c, t in tok.command_token.items() if free.rows[free.row(after, 100), t]} == {
-        "make_wall", "make_bbox", "make_curved_wall", "make_pillar", "make_prim"}
+        "make_wall",
+        "make_bbox",
+        "make_curved_wall",
+        "make_pillar",
+        "make_prim",
+    }
 
 
 def test_references_count_emitted_targets() -> None:
@@ -189,13 +194,20 @@ def test_budget_forces_stop() -> None:
         ([2], "a sequence starts with START (1); got PART (2)"),
         ([1, 9], "between entities PART (2) or STOP (3) is expected; got token 9"),
         ([1, 2, 6], "after PART: make_door needs a make_wall before it (wall0_id names one)"),
-        ([1, 2, 5, 9, 9, 9, 9, 9, 9, 2], "parameter height of make_wall expects a length in [0, 25.6] m "
-                                         "(tokens [9, 1290)); got PART (2)"),
-        ([1, 2, 5, *[9] * 6, 1289, 1290], "parameter thickness of make_wall expects a length in [0, 25.6] m "
-                                          "(tokens [9, 1290)); got token 1290"),
+        (
+            [1, 2, 5, 9, 9, 9, 9, 9, 9, 2],
+            "parameter height of make_wall expects a length in [0, 25.6] m (tokens [9, 1290)); got PART (2)",
+        ),
+        (
+            [1, 2, 5, *[9] * 6, 1289, 1290],
+            "parameter thickness of make_wall expects a length in [0, 25.6] m (tokens [9, 1290)); got token 1290",
+        ),
         ([1, 3, 3], "after STOP only PAD (0) may follow; got STOP (3)"),
-        ([1, 2, 8, *[9] * 8, 2, 5], "after PART: make_wall cannot follow make_bbox: the native profile emits "
-                                    "commands in the order make_wall, make_door, make_window, make_bbox"),
+        (
+            [1, 2, 8, *[9] * 8, 2, 5],
+            "after PART: make_wall cannot follow make_bbox: the native profile emits "
+            "commands in the order make_wall, make_door, make_window, make_bbox",
+        ),
     ],
 )
 def test_trace_explains_the_first_rejected_token(tokens: list[int], message: str) -> None:
@@ -208,8 +220,9 @@ def test_trace_explains_the_first_rejected_token(tokens: list[int], message: str
 def test_explain_in_the_ase_profile() -> None:
     a = automaton("base", "ase")
     s = a.trace([1, 2, 10])[-1]  # make_bbox: the class comes first
-    assert a.explain(s, 6 + 40) == ("parameter class of make_bbox expects a class label (35 known) "
-                                    "(tokens [6, 41)); got token 46")
+    assert a.explain(s, 6 + 40) == (
+        "parameter class of make_bbox expects a class label (35 known) (tokens [6, 41)); got token 46"
+    )
 
 
 def test_trace_accepts_pad_after_stop_only() -> None:
@@ -221,7 +234,9 @@ def test_trace_accepts_pad_after_stop_only() -> None:
 
 def test_rejects_out_of_vocabulary_tokens() -> None:
     a = automaton("base", "native")
-    assert a.explain(a.start_state, a.vocab_size) == f"token {a.vocab_size} is outside the vocabulary [0, {a.vocab_size})"
+    assert (
+        a.explain(a.start_state, a.vocab_size) == f"token {a.vocab_size} is outside the vocabulary [0, {a.vocab_size})"
+    )
     b = a.start(2, backend="numpy")
     b.advance(np.array([a.tokenizer.part, 5]))
     assert b.rejected.tolist() == [False, True]

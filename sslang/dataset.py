@@ -1,0 +1,225 @@
+"""Synthetic datasets: one ASE-format folder per scene, a manifest, resumable and parallel.
+
+A dataset folder holds ``manifest.json`` (format, seed, language hash,
+extensions, options, and totals over the finished scenes) and one folder per
+scene, ``scene_000000`` …, each with ``ase_scene_language.txt``,
+``semidense_points.csv.gz``, ``trajectory.csv`` and ``scene.json`` (its counts),
+written last: a scene folder with ``scene.json`` is finished, anything else is
+redone. Every file is written atomically. Scene *k* depends only on the seed,
+*k* and the language, never on how many workers or shards made it, so a run
+can be split across processes (``workers``) and machines (``shard``: every
+*n*-th scene) and resumed after an interruption, with byte-identical results.
+
+>>> import tempfile, pathlib
+>>> out = pathlib.Path(tempfile.mkdtemp()) / "data"
+>>> summary = synthesize(out, 1, seed=5, points=False, progress=False)
+>>> summary.done, sorted(p.name for p in (out / "scene_000000").iterdir())
+(1, ['ase_scene_language.txt', 'scene.json', 'trajectory.csv'])
+>>> synthesize(out, 1, seed=5, points=False, progress=False).skipped
+1
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .ase import LANGUAGE_FILE, POINTS_FILE, TRAJECTORY_FILE, write_atomic, write_points, write_trajectory
+from .errors import SslangError
+
+__all__ = ["FORMAT", "MARKER", "Summary", "generate_scene", "scene_dir", "synthesize"]
+
+FORMAT = "sslang-synth-1"
+MARKER = "scene.json"
+MANIFEST = "manifest.json"
+
+
+def scene_dir(root: str | Path, index: int) -> Path:
+    """The folder of scene ``index``."""
+    return Path(root) / f"scene_{index:06d}"
+
+
+@dataclass
+class Summary:
+    """What a run did, and where the time went (seconds, summed over scenes)."""
+
+    done: int = 0
+    skipped: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        t = ", ".join(f"{k} {v:.1f}s" for k, v in self.timings.items())
+        return f"{self.done} scene(s) written, {self.skipped} already there" + (f" ({t})" if t else "")
+
+
+def generate_scene(
+    root: str | Path, index: int, seed: int, extensions: Sequence[str] = (), *, points: bool = True
+) -> dict[str, object]:
+    """Make scene ``index`` of the dataset under ``root``; returns its counts and stage timings."""
+    from .language import load_language
+    from .sampler import sample_scene, scene_rng
+    from .simulate import simulate_points
+    from .trajectory import walkthrough
+
+    lang = load_language(tuple(extensions))
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    scene = sample_scene(lang, seed, index)
+    text = scene.write()
+    traj = walkthrough(scene, scene_rng(seed, index, 2))
+    timings["sampling"] = time.perf_counter() - clock
+    cloud = simulate_points(scene, traj, scene_rng(seed, index, 3), timings=timings) if points else None
+    clock = time.perf_counter()
+    folder = scene_dir(root, index)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_atomic(folder / LANGUAGE_FILE, text.encode("utf-8"))
+    write_trajectory(folder / TRAJECTORY_FILE, traj)
+    if cloud is not None:
+        write_points(folder / POINTS_FILE, cloud)
+    counts: dict[str, int] = {c: len(scene.of(c)) for c in lang.commands}
+    info = {
+        "index": index,
+        "seed": seed,
+        "language": lang.hash,
+        "language_sha256": hashlib.sha256(text.encode("utf-8")).hexdigest(),
+        "entities": counts,
+        "rooms": _rooms(scene),
+        "tokens": len(lang.tokenizer("native").tokenize(scene)),
+        "frames": len(traj),
+        "points": 0 if cloud is None else len(cloud),
+        "points_confident": 0 if cloud is None else len(cloud.filtered()),
+    }
+    write_atomic(folder / MARKER, (json.dumps(info, indent=1, sort_keys=True) + "\n").encode("utf-8"))
+    timings["writing"] = time.perf_counter() - clock
+    return {"index": index, "timings": timings}
+
+
+def _rooms(scene) -> int:
+    from .trajectory import rooms_of
+
+    return len(rooms_of(scene))
+
+
+def _job(args: tuple) -> dict[str, object]:
+    root, index, seed, extensions, points = args
+    return generate_scene(root, index, seed, extensions, points=points)
+
+
+def _manifest(seed: int, extensions: Sequence[str], points: bool) -> dict[str, object]:
+    from .language import load_language
+
+    lang = load_language(tuple(extensions))
+    return {
+        "format": FORMAT,
+        "seed": seed,
+        "language": lang.hash,
+        "extensions": list(lang.extensions),
+        "points": points,
+    }
+
+
+def _check_target(root: Path, want: dict[str, object]) -> None:
+    """Refuse any non-empty folder that is not this same dataset (never touch a user's files)."""
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise SslangError(f"{root}: exists and is not a folder")
+    if not any(root.iterdir()):
+        return
+    m = root / MANIFEST
+    if not m.is_file():
+        raise SslangError(f"{root}: not empty and not an sslang dataset (no {MANIFEST}); refusing to write there")
+    try:
+        have = json.loads(m.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise SslangError(f"{m}: unreadable ({e}); refusing to write there") from None
+    if have.get("format") != FORMAT:
+        raise SslangError(f"{root}: not an sslang dataset ({MANIFEST} has format {have.get('format')!r})")
+    for key in ("seed", "language", "points"):
+        if have.get(key) != want[key]:
+            raise SslangError(
+                f"{root}: a dataset made with {key}={have.get(key)!r}; this run has {key}={want[key]!r} "
+                "(use another --out, or the same options)"
+            )
+
+
+def _write_manifest(root: Path, base: dict[str, object]) -> None:
+    totals: dict[str, int] = {}
+    scenes = 0
+    for marker in sorted(root.glob(f"scene_*/{MARKER}")):
+        try:
+            info = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        scenes += 1
+        for k in ("points", "points_confident", "frames", "rooms", "tokens"):
+            totals[k] = totals.get(k, 0) + int(info.get(k, 0))
+        for c, n in info.get("entities", {}).items():
+            totals[c] = totals.get(c, 0) + int(n)
+    data = {**base, "scenes": scenes, "counts": dict(sorted(totals.items()))}
+    write_atomic(root / MANIFEST, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8"))
+
+
+def synthesize(
+    out: str | Path,
+    scenes: int,
+    seed: int = 0,
+    extensions: Sequence[str] = (),
+    *,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    points: bool = True,
+    progress: bool = True,
+) -> Summary:
+    """Make scenes ``0 .. scenes-1`` (those of ``shard`` = (k, n): every index ≡ k mod n) under ``out``.
+
+    Finished scenes are skipped. ``workers`` > 1 spreads scenes over processes.
+    """
+    k, n = shard
+    if not (n >= 1 and 0 <= k < n):
+        raise SslangError(f"shard must be K/N with 0 <= K < N (got {k}/{n})")
+    if scenes < 0:
+        raise SslangError(f"scenes must be >= 0 (got {scenes})")
+    root = Path(out)
+    base = _manifest(seed, extensions, points)
+    _check_target(root, base)
+    root.mkdir(parents=True, exist_ok=True)
+    if not (root / MANIFEST).exists():
+        _write_manifest(root, base)
+    mine = [i for i in range(scenes) if i % n == k]
+    todo = [i for i in mine if not (scene_dir(root, i) / MARKER).is_file()]
+    summary = Summary(skipped=len(mine) - len(todo))
+    jobs = [(str(root), i, seed, tuple(base["extensions"]), points) for i in todo]  # type: ignore[arg-type]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), unit="scene", desc="synth", dynamic_ncols=True)
+    try:
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+
+            # spawn: manifold3d's thread pool does not survive fork
+            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+                for r in pool.imap_unordered(_job, jobs):
+                    _tally(summary, r, bar)
+        else:
+            for job in jobs:
+                _tally(summary, _job(job), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+        _write_manifest(root, base)
+    return summary
+
+
+def _tally(summary: Summary, result: dict[str, object], bar) -> None:
+    summary.done += 1
+    for key, v in result["timings"].items():  # type: ignore[union-attr]
+        summary.timings[key] = summary.timings.get(key, 0.0) + float(v)
+    if bar is not None:
+        bar.update(1)

@@ -1,0 +1,541 @@
+"""Floor plans of synthetic scenes: rooms, walls, doors and windows in ASE conventions.
+
+A :class:`Plan` is the layout a scene is sampled from, as plain data: rooms
+(their floor polygons), per-room zero-thickness walls, openings and furniture
+(:mod:`sslang.furnish`). The samplers of the commands (``SAMPLER`` here for the
+base commands, in the module beside each extension's ``.lark`` for the rest;
+dispatch in :mod:`sslang.sampler`) turn it into entities.
+
+Layouts follow ASE's ground truth: rooms are unions of cells of an irregular
+grid (rectangles, L and U shapes), some exterior corners are cut diagonally
+and some plans are turned by an arbitrary angle (non-Manhattan walls); every
+room has its own walls, so a partition is two parallel walls ``GAP`` apart and
+a door through it names both; doors and windows in an outside wall name one
+wall and ``wall1_id=-1``; all walls share one height.
+
+>>> import numpy as np
+>>> plan = sample_plan(np.random.default_rng(7), PlanOptions(min_rooms=3, max_rooms=3))
+>>> len(plan.rooms), all(w.length > 0.5 for w in plan.walls), 2.4 <= plan.height <= 3.5
+(3, True, True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import shapely
+import shapely.affinity
+from shapely.geometry import LineString, Polygon, box
+from shapely.geometry.polygon import orient
+from shapely.ops import linemerge, unary_union
+
+if TYPE_CHECKING:
+    from .sampler import Draft
+
+__all__ = ["GAP", "SAMPLER", "Item", "Opening", "Plan", "PlanOptions", "Room", "Wall", "sample_plan"]
+
+#: Distance (m) between the two walls of a partition, as in ASE.
+GAP = 0.15
+#: Openings keep this far (m) from wall ends and from each other.
+MARGIN = 0.2
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """What layouts look like (defaults: ASE-like apartments)."""
+
+    min_rooms: int = 1
+    max_rooms: int = 10
+    min_height: float = 2.4  # m, the scene's single wall height
+    max_height: float = 3.5
+    cell: tuple[float, float] = (1.9, 3.9)  # m, side lengths of the grid cells rooms are made of
+    p_chamfer: float = 0.35  # a plan has diagonally cut corners
+    p_rotate: float = 0.25  # a plan is turned by an arbitrary angle
+    p_extra_door: float = 0.25  # a second route between rooms that already connect
+    furnish: bool = True
+
+
+@dataclass
+class Wall:
+    """One straight wall of one room, ``a → b`` clockwise around it (as ASE writes them)."""
+
+    room: int
+    a: np.ndarray
+    b: np.ndarray
+    #: intervals (s0, s1), metres from ``a``, where the wall faces the outside
+    exterior: list[tuple[float, float]] = field(default_factory=list)
+    #: intervals taken by openings (with their margins)
+    taken: list[tuple[float, float]] = field(default_factory=list)
+    #: "straight", or what an extension made of it (e.g. "curved", with ``controls``)
+    kind: str = "straight"
+    controls: tuple[tuple[float, float], tuple[float, float]] | None = None
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(*(self.b - self.a)))
+
+    @property
+    def u(self) -> np.ndarray:
+        """Unit direction a → b."""
+        return (self.b - self.a) / self.length
+
+    @property
+    def inward(self) -> np.ndarray:
+        """Unit floor normal toward the room (walls run clockwise: the room is on the right)."""
+        u = self.u
+        return np.array([u[1], -u[0]])
+
+    def point(self, s: float) -> np.ndarray:
+        return self.a + self.u * s
+
+    def is_free(self, s0: float, s1: float, margin: float = MARGIN) -> bool:
+        """Whether [s0, s1] keeps ``margin`` from the ends and from every opening."""
+        if s0 < margin or s1 > self.length - margin:
+            return False
+        return all(s1 + margin <= t0 or s0 - margin >= t1 for t0, t1 in self.taken)
+
+    def is_exterior(self, s0: float, s1: float) -> bool:
+        return any(e0 <= s0 and s1 <= e1 for e0, e1 in self.exterior)
+
+
+@dataclass
+class Opening:
+    """A door or window: centre on the floor plan (between both walls of a partition)."""
+
+    kind: str  # "door" | "window"
+    walls: tuple[int, int | None]
+    center: np.ndarray
+    bottom: float
+    width: float
+    height: float
+    #: extra parameter values an extension adds (door states)
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass
+class Item:
+    """An object: centre, yaw and full sizes (local x along its width, +y toward its back)."""
+
+    cls: str
+    center: tuple[float, float, float]
+    yaw: float
+    size: tuple[float, float, float]
+    room: int
+    priority: float  # the lowest go first when a scene needs fewer tokens
+    wall: int | None = None  # the wall it stands against
+    support: int | None = None  # the item it stands on
+    role: str = ""  # what the furnisher placed it as ("desk", "wardrobe", ...)
+    dropped: bool = False
+
+    def footprint(self) -> Polygon:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        hx, hy = self.size[0] / 2, self.size[1] / 2
+        pts = [(x * c - y * s + self.center[0], x * s + y * c + self.center[1]) for x, y in _corners(hx, hy)]
+        return Polygon(pts)
+
+    @property
+    def z_range(self) -> tuple[float, float]:
+        return (self.center[2] - self.size[2] / 2, self.center[2] + self.size[2] / 2)
+
+
+def _corners(hx: float, hy: float) -> list[tuple[float, float]]:
+    return [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+
+
+@dataclass
+class Room:
+    """A room: its floor (inside its walls), its walls' indices and what it is used as."""
+
+    polygon: Polygon
+    walls: list[int]
+    kind: str = ""
+    outline: Polygon | None = None  # before the partition inset (the grid cells it covers)
+
+
+@dataclass
+class Plan:
+    """A whole layout; extensions add their entities' values to ``extras`` by command."""
+
+    rooms: list[Room]
+    walls: list[Wall]
+    openings: list[Opening]
+    height: float
+    items: list[Item] = field(default_factory=list)
+    extras: dict[str, list[dict[str, object]]] = field(default_factory=dict)
+    #: per room: (footprint, z0, z1) of everything placed, and of the space doors and windows need
+    occupied: list[list[tuple[Polygon, float, float]]] = field(default_factory=list)
+
+    def fits(self, room: int, shape: Polygon, z0: float, z1: float, *, inside: float = 0.005) -> bool:
+        """Whether ``shape`` (z0..z1) lies in the room and clear of everything placed there."""
+        if not self.rooms[room].polygon.buffer(-inside, join_style="mitre").contains(shape):
+            return False
+        for other, a, b in self.occupied[room]:
+            if min(z1, b) - max(z0, a) > 1e-6 and other.intersection(shape).area > 1e-6:
+                return False
+        return True
+
+    def occupy(self, room: int, shape: Polygon, z0: float, z1: float) -> None:
+        self.occupied[room].append((shape, z0, z1))
+
+
+def sample_plan(rng: np.random.Generator, options: PlanOptions | None = None) -> Plan:
+    """A random layout, furnished unless ``options.furnish`` is False (see the module docstring)."""
+    opts = options or PlanOptions()
+    n = int(rng.integers(opts.min_rooms, opts.max_rooms + 1))
+    height = float(rng.uniform(opts.min_height, opts.max_height))
+    for _attempt in range(50):
+        outlines = _room_outlines(rng, n, opts)
+        if outlines is None:
+            continue
+        plan = _walls_and_openings(rng, outlines, height, opts)
+        if plan is not None:
+            break
+    else:  # pragma: no cover - 50 failures in a row would be a bug in the layout rules
+        raise RuntimeError("could not sample a floor plan")
+    if opts.furnish:
+        from .furnish import furnish
+
+        furnish(plan, rng)
+    return plan
+
+
+# -- rooms ----------------------------------------------------------------------
+
+
+def _room_outlines(rng: np.random.Generator, n: int, opts: PlanOptions) -> list[Polygon] | None:
+    # Cells beyond one per room make rooms of several cells: long rooms, L and U shapes.
+    extra = int(rng.integers(n // 2, n + 3))
+    m = n + extra
+    cols = int(np.clip(round(math.sqrt(m * rng.uniform(0.7, 1.5))), 1, m))
+    rows = math.ceil(m / cols) + int(rng.integers(0, 2))
+    xs = np.r_[0.0, np.cumsum(rng.uniform(*opts.cell, cols))]
+    ys = np.r_[0.0, np.cumsum(rng.uniform(*opts.cell, rows))]
+    start = (int(rng.integers(cols)), int(rng.integers(rows)))
+    active = [start]
+    while len(active) < m:
+        have = set(active)
+        frontier = sorted(
+            {
+                (c + dc, r + dr)
+                for c, r in active
+                for dc, dr in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                if 0 <= c + dc < cols and 0 <= r + dr < rows and (c + dc, r + dr) not in have
+            }
+        )
+        if not frontier:
+            break
+        active.append(frontier[int(rng.integers(len(frontier)))])
+    if len(active) < n:
+        return None
+    active.sort()
+    # Rooms grow from n seed cells until every cell belongs to one: connected, often L or U shaped.
+    owner = {active[i]: k for k, i in enumerate(rng.choice(len(active), n, replace=False))}
+    while len(owner) < len(active):
+        options = sorted(
+            {
+                (owner[cell], nb)
+                for cell in owner
+                for nb in (
+                    (cell[0] + 1, cell[1]),
+                    (cell[0] - 1, cell[1]),
+                    (cell[0], cell[1] + 1),
+                    (cell[0], cell[1] - 1),
+                )
+                if nb in set(active) and nb not in owner
+            }
+        )
+        k, cell = options[int(rng.integers(len(options)))]
+        owner[cell] = k
+    rooms = []
+    for k in range(n):
+        cells = [box(xs[c], ys[r], xs[c + 1], ys[r + 1]) for (c, r), o in sorted(owner.items()) if o == k]
+        poly = unary_union(cells)
+        if not isinstance(poly, Polygon) or poly.interiors:
+            return None
+        rooms.append(_simplified(poly))
+    if rng.random() < opts.p_chamfer:
+        rooms = _chamfer(rng, rooms)
+    if rng.random() < opts.p_rotate:
+        angle = float(rng.uniform(-math.pi, math.pi))
+        rooms = [shapely.affinity.rotate(p, angle, origin=(0, 0), use_radians=True) for p in rooms]
+    centre = unary_union(rooms).centroid
+    dx, dy = -centre.x + rng.uniform(-2, 2), -centre.y + rng.uniform(-2, 2)
+    return [shapely.affinity.translate(p, dx, dy) for p in rooms]
+
+
+def _simplified(poly: Polygon) -> Polygon:
+    return Polygon(_ring(poly))
+
+
+def _ring(poly: Polygon) -> list[tuple[float, float]]:
+    """The exterior ring without the closing point, repeated points or collinear vertices."""
+    pts = [tuple(p) for p in np.asarray(poly.exterior.coords)[:-1]]
+    changed = True
+    while changed and len(pts) > 3:
+        changed = False
+        for i in range(len(pts)):
+            p0, p1, p2 = np.array(pts[i - 1]), np.array(pts[i]), np.array(pts[(i + 1) % len(pts)])
+            d1, d2 = p1 - p0, p2 - p1
+            if np.hypot(*d1) < 1e-6 or abs(d1[0] * d2[1] - d1[1] * d2[0]) < 1e-9 * max(
+                1.0, np.hypot(*d1) * np.hypot(*d2)
+            ):
+                del pts[i]
+                changed = True
+                break
+    return pts
+
+
+def _chamfer(rng: np.random.Generator, rooms: list[Polygon]) -> list[Polygon]:
+    # Cut convex corners of the building that belong to one room only: a diagonal wall.
+    out = list(rooms)
+    for _ in range(int(rng.integers(1, 3))):
+        cands = []
+        for k, poly in enumerate(out):
+            others = unary_union([p for j, p in enumerate(out) if j != k])
+            pts = _ring(orient(poly, 1.0))
+            for i, v in enumerate(pts):
+                p0, p1 = np.array(pts[i - 1]), np.array(pts[(i + 1) % len(pts)])
+                e1, e2 = p0 - np.array(v), p1 - np.array(v)
+                convex = (np.array(v) - p0)[0] * e2[1] - (np.array(v) - p0)[1] * e2[0] > 0
+                orthogonal = abs(float(np.dot(e1, e2))) < 1e-6
+                if convex and orthogonal and (others.is_empty or others.distance(shapely.Point(v)) > 1e-6):
+                    cands.append((k, v, e1, e2))
+        if not cands:
+            break
+        k, v, e1, e2 = cands[int(rng.integers(len(cands)))]
+        l1 = float(rng.uniform(0.5, min(1.6, 0.4 * np.hypot(*e1))))
+        l2 = float(rng.uniform(0.5, min(1.6, 0.4 * np.hypot(*e2))))
+        v = np.array(v)
+        tri = Polygon([v, v + e1 / np.hypot(*e1) * l1, v + e2 / np.hypot(*e2) * l2])
+        cut = out[k].difference(tri)
+        if isinstance(cut, Polygon) and not cut.interiors:
+            out[k] = _simplified(cut)
+    return out
+
+
+# -- walls and openings ------------------------------------------------------------
+
+
+def _walls_and_openings(
+    rng: np.random.Generator, outlines: list[Polygon], height: float, opts: PlanOptions
+) -> Plan | None:
+    rooms: list[Room] = []
+    walls: list[Wall] = []
+    for k, outline in enumerate(outlines):
+        inner = outline.buffer(-GAP / 2, join_style="mitre", mitre_limit=10.0) if len(outlines) > 1 else outline
+        if not isinstance(inner, Polygon) or inner.is_empty or inner.interiors:
+            return None
+        pts = _ring(orient(inner, -1.0))  # clockwise, as ASE writes walls
+        first = min(range(len(pts)), key=lambda i: (-round(pts[i][1], 6), round(pts[i][0], 6)))
+        pts = pts[first:] + pts[:first]
+        ids = []
+        for i, p in enumerate(pts):
+            a, b = np.array(p, dtype=float), np.array(pts[(i + 1) % len(pts)], dtype=float)
+            if np.hypot(*(b - a)) < 0.3:
+                return None  # a sliver wall: the inset folded a corner
+            ids.append(len(walls))
+            walls.append(Wall(k, a, b))
+        rooms.append(Room(Polygon(pts), ids, outline=outline))
+    for w in walls:
+        others = unary_union([o for j, o in enumerate(outlines) if j != w.room])
+        probe = LineString([w.a - w.inward * (GAP / 2 + 0.03), w.b - w.inward * (GAP / 2 + 0.03)])
+        outside = probe if others.is_empty else probe.difference(others)
+        for piece in getattr(outside, "geoms", [outside]):
+            if piece.is_empty or piece.length < 1e-3:
+                continue
+            s = sorted(float(np.dot(np.asarray(c) - (w.a - w.inward * (GAP / 2 + 0.03)), w.u)) for c in piece.coords)
+            w.exterior.append((max(0.0, s[0]), min(w.length, s[-1])))
+    plan = Plan(rooms, walls, [], height, occupied=[[] for _ in rooms])
+    if not _interior_doors(rng, plan, outlines, opts):
+        return None
+    _exterior_openings(rng, plan)
+    return plan
+
+
+def _interior_doors(rng: np.random.Generator, plan: Plan, outlines: list[Polygon], opts: PlanOptions) -> bool:
+    n = len(outlines)
+    edges = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            shared = outlines[i].boundary.intersection(outlines[j].boundary)
+            if shared.is_empty or shared.length < 1.3:
+                continue
+            lines = [g for g in getattr(shared, "geoms", [shared]) if isinstance(g, LineString)]
+            merged = linemerge(lines) if len(lines) > 1 else lines[0]
+            pieces = [g for g in getattr(merged, "geoms", [merged]) if isinstance(g, LineString) and g.length >= 1.3]
+            if pieces:
+                edges.append((i, j, pieces))
+    parent = list(range(n))
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for e in rng.permutation(len(edges)):
+        i, j, pieces = edges[int(e)]
+        joined = root(i) != root(j)
+        if not joined and rng.random() >= opts.p_extra_door:
+            continue
+        if _door_between(rng, plan, i, j, pieces) and joined:
+            parent[root(i)] = root(j)
+    return len({root(k) for k in range(n)}) == 1
+
+
+def _door_size(rng: np.random.Generator, height: float, room: float) -> tuple[float, float]:
+    # Most doors are single leaves; ASE also has wide openings (1.7-1.9 m).
+    w = float(rng.uniform(0.8, 1.05) if rng.random() < 0.65 else rng.uniform(1.05, 1.9))
+    h = float(rng.uniform(1.95, min(2.3, height - 0.15)))
+    return min(w, room), h
+
+
+def _door_between(rng: np.random.Generator, plan: Plan, i: int, j: int, pieces: list[LineString]) -> bool:
+    for _ in range(8):
+        piece = pieces[int(rng.integers(len(pieces)))]
+        w, h = _door_size(rng, plan.height, piece.length - 2 * MARGIN - 0.2)
+        if w < 0.7:
+            continue
+        t = _uniform(rng, MARGIN + 0.1 + w / 2, piece.length - MARGIN - 0.1 - w / 2)
+        c = np.asarray(piece.interpolate(t).coords[0])
+        hosts = []
+        for room in (i, j):
+            best = None
+            for wid in plan.rooms[room].walls:
+                wall = plan.walls[wid]
+                s = float(np.dot(c - wall.a, wall.u))
+                d = float(np.dot(c - wall.a, wall.inward))
+                if abs(d + GAP / 2) < 1e-3 and wall.is_free(s - w / 2, s + w / 2):
+                    best = (wid, s)
+            if best is None:
+                break
+            hosts.append(best)
+        if len(hosts) != 2:
+            continue
+        for wid, s in hosts:
+            plan.walls[wid].taken.append((s - w / 2, s + w / 2))
+        plan.openings.append(Opening("door", (hosts[0][0], hosts[1][0]), c, 0.0, w, h))
+        return True
+    return False
+
+
+def _exterior_openings(rng: np.random.Generator, plan: Plan) -> None:
+    H = plan.height
+    outside = [k for k, w in enumerate(plan.walls) if w.exterior]
+    n_doors = int(rng.choice([0, 1, 1, 1, 1, 1, 1, 2, 2, 2]))
+    for _ in range(n_doors):
+        for _try in range(10):
+            if not outside:
+                break
+            wid = outside[int(rng.integers(len(outside)))]
+            wall = plan.walls[wid]
+            w, h = _door_size(rng, H, wall.length - 2 * MARGIN)
+            placed = _on_wall(rng, plan, wid, w, "door", 0.0, h)
+            if placed:
+                break
+    for wid in outside:
+        wall = plan.walls[wid]
+        ext = sum(e1 - e0 for e0, e1 in wall.exterior)
+        count = int(rng.random() < 0.6) + int(ext > 5.0 and rng.random() < 0.5)
+        for _ in range(count):
+            for _try in range(6):
+                w = float(rng.uniform(0.6, min(2.6, max(0.61, ext - 2 * MARGIN))))
+                h = float(rng.uniform(0.8, min(2.3, H - 0.4)))
+                bottom = float(rng.uniform(0.1, max(0.11, min(1.1, H - 0.1 - h))))
+                if _on_wall(rng, plan, wid, w, "window", bottom, h):
+                    break
+
+
+def _on_wall(rng: np.random.Generator, plan: Plan, wid: int, w: float, kind: str, bottom: float, h: float) -> bool:
+    wall = plan.walls[wid]
+    if wall.length < w + 2 * MARGIN:
+        return False
+    s = _uniform(rng, MARGIN + w / 2, wall.length - MARGIN - w / 2)
+    if not (wall.is_exterior(s - w / 2, s + w / 2) and wall.is_free(s - w / 2, s + w / 2)):
+        return False
+    wall.taken.append((s - w / 2, s + w / 2))
+    plan.openings.append(Opening(kind, (wid, None), wall.point(s), bottom, w, h))
+    return True
+
+
+def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    """U(lo, hi), or lo when rounding made hi a hair smaller."""
+    return lo + max(0.0, hi - lo) * float(rng.random())
+
+
+# -- the base commands' samplers ------------------------------------------------------
+
+
+def _xy(p: np.ndarray) -> tuple[float, float]:
+    return (_r(p[0]), _r(p[1]))
+
+
+def _r(x: float) -> float:
+    # Micrometres: short lines, and sums such as "on top of the table" touch exactly.
+    return round(float(x), 6) + 0.0
+
+
+def emit_walls(draft: Draft) -> None:
+    """``make_wall``: every straight wall of the plan, room by room."""
+    H = _r(draft.plan.height)
+    for k, w in enumerate(draft.plan.walls):
+        if w.kind != "straight":
+            continue
+        (ax, ay), (bx, by) = _xy(w.a), _xy(w.b)
+        draft.add("make_wall", k, a_x=ax, a_y=ay, a_z=0.0, b_x=bx, b_y=by, b_z=0.0, height=H, thickness=0.0)
+
+
+def opening_values(draft: Draft, o: Opening) -> dict[str, object]:
+    """The parameter values of an opening (``make_door`` / ``make_window``)."""
+    none = draft.language.command(f"make_{o.kind}").param("wall1_id").type.none  # type: ignore[union-attr]
+    w0, w1 = o.walls
+    x, y = _xy(o.center)
+    return {
+        "wall0_id": draft.id_of("make_wall", w0),
+        "wall1_id": none if w1 is None else draft.id_of("make_wall", w1),
+        "position_x": x,
+        "position_y": y,
+        "position_z": _r(o.bottom + o.height / 2),
+        "width": _r(o.width),
+        "height": _r(o.height),
+    }
+
+
+def emit_doors(draft: Draft) -> None:
+    """``make_door``: interior doors first (both walls named), then doors to the outside."""
+    for k, o in enumerate(draft.plan.openings):
+        if o.kind == "door":
+            draft.add("make_door", k, **opening_values(draft, o))
+
+
+def emit_windows(draft: Draft) -> None:
+    """``make_window``: windows in outside walls."""
+    for k, o in enumerate(draft.plan.openings):
+        if o.kind == "window":
+            draft.add("make_window", k, **opening_values(draft, o))
+
+
+def emit_bboxes(draft: Draft) -> None:
+    """``make_bbox``: the furniture, yaw wrapped to [-π, π)."""
+    for k, it in enumerate(draft.plan.items):
+        if it.dropped:
+            continue
+        yaw = (it.yaw + math.pi) % (2 * math.pi) - math.pi
+        draft.add(
+            "make_bbox",
+            k,
+            **{"class": it.cls},
+            position_x=_r(it.center[0]),
+            position_y=_r(it.center[1]),
+            position_z=_r(it.center[2]),
+            angle_z=yaw,
+            scale_x=_r(it.size[0]),
+            scale_y=_r(it.size[1]),
+            scale_z=_r(it.size[2]),
+        )
+
+
+SAMPLER = {"make_wall": emit_walls, "make_door": emit_doors, "make_window": emit_windows, "make_bbox": emit_bboxes}

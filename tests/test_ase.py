@@ -1,0 +1,120 @@
+"""ASE folders: the same readers for real ASE files and generated ones; PLY, XYZ and NPZ clouds."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sslang import SslangError, load_language
+from sslang.ase import (
+    Confidence,
+    PointCloud,
+    load_points,
+    load_scene_folder,
+    read_points,
+    read_trajectory,
+    write_points,
+    write_trajectory,
+)
+from sslang.raycast import RayCaster, embree_available
+from sslang.sampler import scene_rng
+from sslang.simulate import simulate_points
+from sslang.trajectory import rooms_of, walkthrough
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SCENE_0 = SHARED / "fixtures" / "ase" / "scene_0"
+needs_scene_0 = pytest.mark.skipif(not SCENE_0.is_dir(), reason="../shared/fixtures/ase/scene_0 is absent")
+
+
+@needs_scene_0
+def test_the_real_ase_folder_reads():
+    f = load_scene_folder(SCENE_0)
+    assert len(f.scene.of("make_wall")) == 8 and f.points is None
+    t = f.trajectory
+    assert len(t) == 350 and t.graph_uid == "simulated"
+    assert np.all(np.diff(t.timestamps_us) == 100_000)
+    assert np.allclose(np.linalg.norm(t.quaternions, axis=1), 1.0)
+    assert t.positions[0].tolist() == [1.512153615099417, 3.8880719330446656, 1.4342093633104345]
+    # the device looks horizontally (its z axis) with its x axis down, as our walker's does
+    r = t.rotations()
+    assert np.mean(r[:, 2, 0] < -0.5) > 0.8 and np.mean(np.abs(r[:, 2, 2]) < 0.6) > 0.8
+
+
+@needs_scene_0
+def test_trajectory_round_trips_ase_bytes(tmp_path):
+    t = read_trajectory(SCENE_0 / "trajectory.csv")
+    write_trajectory(tmp_path / "trajectory.csv", t)
+    assert (tmp_path / "trajectory.csv").read_bytes() == (SCENE_0 / "trajectory.csv").read_bytes()
+
+
+@needs_scene_0
+def test_ase_ground_truth_can_be_walked_and_observed():
+    scene = load_language().read_file(SCENE_0 / "ase_scene_language.txt")
+    t = walkthrough(scene, np.random.default_rng(0))
+    from shapely import contains_xy
+
+    assert all(contains_xy(p, t.positions[:, 0], t.positions[:, 1]).any() for p, _ in rooms_of(scene))
+    cloud = simulate_points(scene, t, scene_rng(0, 0, 3)).filtered()
+    assert len(cloud) > 20_000
+
+
+def test_points_round_trip_columns_by_name_and_the_confidence_filter(tmp_path):
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-20, 20, (1000, 3))
+    inv = rng.uniform(0, 0.002, 1000)
+    dist = rng.uniform(0, 0.02, 1000)
+    write_points(tmp_path / "p.csv.gz", PointCloud(xyz, inv, dist))
+    back = read_points(tmp_path / "p.csv.gz", confidence=None)
+    assert np.allclose(back.xyz, xyz, atol=6e-6) and np.allclose(back.inv_dist_std, inv, atol=6e-9)
+    assert back.uid.tolist() == list(range(1000))
+    keep = (inv <= 0.001) & (dist <= 0.01)
+    assert len(read_points(tmp_path / "p.csv.gz")) == keep.sum()
+    loose = read_points(tmp_path / "p.csv.gz", confidence=Confidence(0.002, 0.02))
+    assert len(loose) == 1000
+    # newer ASE files: other column order, num_observations, a text graph_uid, no gzip
+    rows = ["graph_uid,num_observations,pz_world,uid,dist_std,px_world,inv_dist_std,py_world"]
+    rows += [f"abc-1,{k},{z},{k},0.001,{x},0.0002,{y}" for k, (x, y, z) in enumerate(xyz[:5])]
+    (tmp_path / "semidense_points.csv").write_text("\n".join(rows) + "\n")
+    other = load_scene_folder(tmp_path).points
+    assert np.allclose(other.xyz, xyz[:5])
+
+
+def test_bad_point_files_are_errors_not_tracebacks(tmp_path):
+    (tmp_path / "a.csv").write_text("uid,px_world\n1,2\n")
+    with pytest.raises(SslangError, match="no column py_world"):
+        read_points(tmp_path / "a.csv")
+    with gzip.open(tmp_path / "b.csv.gz", "wt") as fh:
+        fh.write("px_world,py_world,pz_world,inv_dist_std,dist_std\n1,2,3,4\n")
+    with pytest.raises(SslangError, match="columns"):
+        read_points(tmp_path / "b.csv.gz")
+    with pytest.raises(SslangError, match="not a folder"):
+        load_scene_folder(tmp_path / "nope")
+
+
+def test_load_points_reads_every_format(tmp_path):
+    import trimesh
+
+    pts = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
+    np.savetxt(tmp_path / "p.xyz", pts)
+    np.savez(tmp_path / "p.npz", xyz=pts)
+    trimesh.PointCloud(pts).export(tmp_path / "p.ply")
+    write_points(tmp_path / "p.csv.gz", PointCloud(pts, np.zeros(2), np.zeros(2)))
+    for name in ("p.xyz", "p.npz", "p.ply", "p.csv.gz"):
+        assert np.allclose(load_points(tmp_path / name), pts), name
+
+
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
+def test_numpy_fallback_agrees_with_embree():
+    import trimesh
+
+    m = trimesh.creation.icosphere(2)
+    rng = np.random.default_rng(1)
+    o = rng.uniform(-0.2, 0.2, (500, 3))
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t1, f1 = RayCaster(m.vertices, m.faces, "embree").first_hit(o, d)
+    t2, f2 = RayCaster(m.vertices, m.faces, "numpy").first_hit(o, d)
+    assert np.allclose(t1, t2, atol=1e-5) and np.mean(f1 == f2) > 0.99
