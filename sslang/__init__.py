@@ -15,7 +15,7 @@ from .scene import Entity, Scene
 from .writer import write_entity, write_scene
 
 
-def __getattr__(name: str):  # noqa: ANN202
+def __getattr__(name: str):
     # The decoding API, imported on first use (sslang.decoding needs torch at call time only).
     if name == "build_automaton":
         from .automaton import build_automaton
@@ -37,6 +37,7 @@ __all__ = [
     "Entity",
     "Language",
     "Param",
+    "Sampling",
     "Scene",
     "SceneError",
     "SslangError",
@@ -44,7 +45,6 @@ __all__ = [
     "available_extensions",
     "build_automaton",
     "decode",
-    "Sampling",
     "load_language",
     "write_entity",
     "write_scene",
