@@ -30,6 +30,7 @@ _MAX_WARNINGS = 20
     help="Ground truth without any make_bbox: skip its object scores, or score predicted boxes as false positives.",
 )
 @click.option("--no-per-scene", is_flag=True, help="Leave the per-scene rows out of --json.")
+@click.option("--force", is_flag=True, help="Write figures into a --plots folder that is not empty.")
 @ext_option
 def eval_command(
     pred: str,
@@ -40,6 +41,7 @@ def eval_command(
     lenient: bool,
     unannotated: str,
     no_per_scene: bool,
+    force: bool,
     exts: tuple[str, ...],
 ) -> None:
     """Score predicted scenes PRED against ground truth GT (two files, or two folders).
@@ -65,6 +67,8 @@ def eval_command(
     from .metrics.pairing import evaluate_paths
     from .metrics.report import format_report, to_json
 
+    if plots_dir is not None and not force and Path(plots_dir).is_dir() and any(Path(plots_dir).iterdir()):
+        fail(f"{plots_dir} is not empty; figures there would be overwritten (use --force)")
     lang = language_of(exts)
     overlays: list[tuple[str, object, object]] = []
 

@@ -108,6 +108,10 @@ def test_plots_are_written(tmp_path):
     files = sorted(p.name for p in (tmp_path / "fig").iterdir())
     assert files == ["f1_layout.png", "f1_objects.png", "overlay_s0.png"]
     assert all((tmp_path / "fig" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in files)
+    # A folder that already holds files is not written into without --force.
+    again = run("eval", str(pred), str(gt), "--plots", str(tmp_path / "fig"))
+    assert again.exit_code == 1 and "--force" in again.output
+    assert run("eval", str(pred), str(gt), "--plots", str(tmp_path / "fig"), "--force").exit_code == 0
 
 
 def test_fallback_overlay_draws_without_the_renderer(tmp_path, monkeypatch):
