@@ -51,6 +51,7 @@ def test_trajectory_round_trips_ase_bytes(tmp_path):
 
 
 @needs_scene_0
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
 def test_ase_ground_truth_can_be_walked_and_observed():
     scene = load_language().read_file(SCENE_0 / "ase_scene_language.txt")
     t = walkthrough(scene, np.random.default_rng(0))

@@ -13,11 +13,15 @@ from sslang import SslangError, load_language
 from sslang.ase import load_scene_folder
 from sslang.cli import main
 from sslang.dataset import MARKER, scene_dir, synthesize
+from sslang.raycast import embree_available
 from sslang.sampler import sample_scene, scene_rng
 from sslang.simulate import simulate_points
 from sslang.trajectory import rooms_of, walkthrough
 
 SEED, SCENES = 1, 3
+# Without embreex the numpy ray caster is minutes per apartment: point clouds need Embree here.
+needs_embree = pytest.mark.skipif(not embree_available(), reason="embreex is not installed (pip install embreex)")
+POINTS = embree_available()
 
 
 def _files(root):
@@ -27,18 +31,19 @@ def _files(root):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth") / "one"
-    synthesize(root, SCENES, SEED, progress=False)
+    synthesize(root, SCENES, SEED, points=POINTS, progress=False)
     return root
 
 
 def test_same_seed_is_byte_identical_across_workers_and_shards(dataset, tmp_path):
     two = tmp_path / "two"
-    synthesize(two, SCENES, SEED, workers=2, progress=False)
+    synthesize(two, SCENES, SEED, workers=2, points=POINTS, progress=False)
     sharded = tmp_path / "sharded"
     for k in (1, 0):
-        synthesize(sharded, SCENES, SEED, shard=(k, 2), progress=False)
+        synthesize(sharded, SCENES, SEED, shard=(k, 2), points=POINTS, progress=False)
     want = _files(dataset)
-    assert set(want) >= {"manifest.json", "scene_000000/semidense_points.csv.gz", "scene_000002/trajectory.csv"}
+    assert set(want) >= {"manifest.json", "scene_000000/ase_scene_language.txt", "scene_000002/trajectory.csv"}
+    assert ("scene_000001/semidense_points.csv.gz" in want) == POINTS
     assert _files(two) == want
     assert _files(sharded) == want
 
@@ -73,6 +78,7 @@ def test_refuses_foreign_folders(tmp_path):
         synthesize(other, 1, 0, shard=(2, 2), points=False, progress=False)
 
 
+@needs_embree
 def test_folders_read_back_with_the_ase_readers(dataset):
     lang = load_language()
     manifest = json.loads((dataset / "manifest.json").read_text())
@@ -90,6 +96,7 @@ def test_folders_read_back_with_the_ase_readers(dataset):
     assert manifest["counts"]["points"] == total
 
 
+@needs_embree
 def test_point_clouds_are_semi_dense_and_where_the_ground_truth_is(dataset):
     for k in range(SCENES):
         f = load_scene_folder(scene_dir(dataset, k))
@@ -112,6 +119,7 @@ def test_point_clouds_are_semi_dense_and_where_the_ground_truth_is(dataset):
         assert np.sum(near_floor & on_walls) > 3 * np.sum(mid & on_walls)
 
 
+@needs_embree
 def test_unfiltered_clouds_carry_outliers(dataset):
     raw = load_scene_folder(scene_dir(dataset, 0), confidence=None)
     d = surface_distance(raw.scene, raw.points.xyz)
@@ -133,6 +141,7 @@ def test_the_walk_visits_every_room_through_doors():
         assert step.max() < 0.3  # no jumps through walls: at most a fast step per 0.1 s
 
 
+@needs_embree
 def test_extension_scenes_simulate(tmp_path):
     lang = load_language(["prim", "door_state", "pillar", "curved_wall", "wall_prim"])
     s = sample_scene(lang, 2, 1)
