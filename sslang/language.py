@@ -18,12 +18,13 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import re
+import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from importlib import metadata, resources
 from pathlib import Path
-from types import MappingProxyType
+from types import MappingProxyType, ModuleType
 from typing import TYPE_CHECKING
 
 from lark import Lark
@@ -115,6 +116,22 @@ class Language:
         """Python modules beside the selected extensions' declarations, by extension name."""
         return {f.extension: f.module for f in self.fragments if f.extension and f.module}
 
+    def extension_modules(self) -> list[tuple[str, ModuleType]]:
+        """Those modules imported, once per Language, in selection order: where the compiler
+        finds ``GEOMETRY`` and the sampler ``SAMPLER``. A module that fails to import is an
+        SslangError naming the extension."""
+        if "modules" not in self._cache:
+            loaded = []
+            for ext, name in self.modules.items():
+                try:
+                    loaded.append((ext, _import_module(name)))
+                except SslangError:
+                    raise
+                except Exception as e:  # a user's module failing to import is their error, reported by name
+                    raise SslangError(f"extension '{ext}': cannot import {name}: {e}") from e
+            self._cache["modules"] = loaded
+        return self._cache["modules"]
+
     def read(self, text: str, filename: str = "<string>", *, lenient: bool = False) -> Scene:
         """Read scene text (see :class:`sslang.reader.Reader`)."""
         return self.reader.read(text, filename, lenient=lenient)
@@ -139,6 +156,20 @@ class Language:
     def __repr__(self) -> str:
         ext = ", ".join(self.extensions) or "base"
         return f"Language({ext}; {len(self.commands)} commands; {self.hash[:12]})"
+
+
+def _import_module(name: str) -> ModuleType:
+    """A dotted module, or a ``.py`` file beside a user's ``.lark`` (under a private, path-unique name)."""
+    if name.endswith(".py") or "/" in name or "\\" in name:
+        path = Path(name)
+        key = f"sslang_user_ext_{path.stem}_{zlib.crc32(str(path.resolve()).encode()):08x}"
+        spec = importlib.util.spec_from_file_location(key, path)
+        if spec is None or spec.loader is None:
+            raise SslangError(f"cannot load extension module {name}")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return importlib.import_module(name)
 
 
 def _hashable(v: object) -> object:

@@ -119,16 +119,9 @@ def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
 @lru_cache(maxsize=64)
 def _table(language: Language) -> dict[str, Sampler]:
     from . import floorplan
-    from .compiler import _load_module
 
     table: dict[str, Sampler] = {k: _as_sampler(v) for k, v in floorplan.SAMPLER.items()}
-    for ext, modname in language.modules.items():
-        try:
-            mod = _load_module(modname)
-        except SslangError:
-            raise
-        except Exception as e:  # a user's module failing to import is their error, reported by name
-            raise SslangError(f"extension '{ext}': cannot import {modname}: {e}") from e
+    for _ext, mod in language.extension_modules():
         table.update({k: _as_sampler(v) for k, v in getattr(mod, "SAMPLER", {}).items()})
     missing = [c for c in language.commands if c not in table]
     if missing:
