@@ -316,9 +316,6 @@ class Automaton:
             if info.kind == COMMAND and info.command in self._column:
                 count_step[s, self._column[info.command]] = 1
         self.count_step = _readonly(count_step)
-        # For Cursor: the reference column and the counter to increment per state, as lists.
-        inc = np.where(count_step.any(axis=1), count_step.argmax(axis=1), -1)
-        self._scalar_tables = (ref_column.tolist(), inc.tolist())
         # The only allowed token of each row, or -1 (counted from the spans: cheaper than summing rows).
         forced = np.full(base, -1, dtype=np.int32)
         for key, row in keys.items():
@@ -331,6 +328,29 @@ class Automaton:
                 forced[b + 1] = first
         self.forced = _readonly(forced)
         self._tables: dict[tuple, _Tables] = {}
+        self._lists: tuple | None = None
+        self._fused_tables: _Fused | None = None
+
+    def _scalar_tables(self) -> tuple:
+        """Cursor's tables as Python lists and bytes (built on first use, off the build time):
+        next state per state and token, allowed bytes per mask row, budget rows per state, the
+        reference column per state and the counter each state increments (-1: none)."""
+        if self._lists is None:
+            inc = np.where(self.count_step.any(axis=1), self.count_step.argmax(axis=1), -1)
+            ok = self.rows.view(np.uint8)
+            self._lists = (
+                self.next_state.tolist(),
+                [ok[r].tobytes() for r in range(len(ok))],
+                self.row_index.tolist(),
+                self.ref_column.tolist(),
+                inc.tolist(),
+            )
+        return self._lists
+
+    def _fused(self) -> _Fused:
+        if self._fused_tables is None:
+            self._fused_tables = _Fused(self)
+        return self._fused_tables
 
     # -- introspection ----------------------------------------------------------
     def info(self, state: int) -> StateInfo:
@@ -512,7 +532,7 @@ class Automaton:
         state = np.full(batch_size, self.start_state, dtype=np.int64)
         remaining = caps.astype(np.int64) - 1
         counts = np.zeros((batch_size, len(self.counted) + 1), dtype=np.int64) if self.counted else None
-        return BatchState(t, t.asarray(state), t.asarray(remaining), None if counts is None else t.asarray(counts))
+        return BatchState(t, state, remaining, counts)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -581,6 +601,46 @@ class _SpanFinder:
         return (f.first_token + lo_b, f.first_token + hi_b + 1)
 
 
+class _Fused:
+    """The step tables of :class:`BatchState`, flattened so that a step is a few whole-array calls.
+
+    Each sequence keeps a row of int64 registers, ``regs[b] = (key, rkey, cref, count_0, …, 0)``:
+
+    ``key``    ``state * (V + 2) + 1``: ``key + clip(token, -1, V)`` indexes :attr:`delta`; columns
+               -1 and V (any token outside the vocabulary) lead to REJECT;
+    ``rkey``   ``state * 2(L + 1) + (L + 1) + remaining`` indexes :attr:`row_index` (the budget
+               rows twice over, so a negative remaining past STOP reads a row of equal entries);
+    ``cref``   the flat index (into all registers) of the count the state's mask row adds: that of
+               its reference target, or the last register, always 0;
+    ``count_c`` the entities emitted of command ``Automaton.counted[c]``.
+
+    The row of a sequence is ``row_index[rkey] + regs.flat[cref]``, and a step adds
+    ``delta[key + token]`` (the change of every register for that transition) to its registers.
+    """
+
+    def __init__(self, a: Automaton):
+        n, v, cap, k = a.n_states, a.vocab_size, a.max_length, len(a.counted)
+        self.stride, self.width, self.offset = v + 2, 2 * (cap + 1), cap + 1
+        self.n_regs = 3 + k + 1
+        states = np.arange(n, dtype=np.int64)
+        self.key = states * self.stride + 1
+        self.rkey = states * self.width + self.offset
+        self.cref = 3 + a.ref_column.astype(np.int64)  # the register index within a sequence's row
+        nxt = np.full((n, self.stride), a.reject, dtype=np.int64)
+        nxt[:, 1 : v + 1] = a.next_state
+        delta = np.zeros((n, self.stride, self.n_regs), dtype=np.int64)
+        delta[..., 0] = self.key[nxt] - self.key[:, None]
+        delta[..., 1] = self.rkey[nxt] - self.rkey[:, None] - 1  # every step spends one token of the budget
+        delta[..., 2] = self.cref[nxt] - self.cref[:, None]
+        delta[..., 3 : 3 + k] = a.count_step[nxt, :k]
+        self.delta = delta.reshape(n * self.stride, self.n_regs)
+        self.row_index = np.concatenate([a.row_index, a.row_index], axis=1).astype(np.int64).ravel()
+
+
+# The clip ufunc itself: np.clip adds a microsecond of argument checks per call.
+_clip = getattr(getattr(np, "_core", None), "umath", np).clip
+
+
 @dataclass(frozen=True)
 class _Tables:
     """The runtime tables on one backend and device (indices as int64 for torch)."""
@@ -588,36 +648,25 @@ class _Tables:
     backend: str
     device: object
     automaton: Automaton
-    next_state: Any
-    row_index: Any
-    ref_column: Any
-    count_step: Any
     slot: Any
     done: Any
     allowed_rows: Any
     bias_rows: Any  # 0 where allowed, -inf elsewhere: added to logits
     forced: Any
+    delta: Any  # _Fused.delta and .row_index on this backend
+    row_index: Any
+    fused: _Fused
     torch: Any = None  # the torch module, for the torch backend
 
     @staticmethod
     def make(a: Automaton, backend: str, device: object, dtype: object) -> _Tables:
         bias = np.where(a.rows, np.float32(0.0), np.float32(-np.inf))
+        fused = a._fused()
         if backend == "numpy":
             if dtype is not None:
                 bias = bias.astype(dtype)
             return _Tables(
-                "numpy",
-                None,
-                a,
-                a.next_state,
-                a.row_index,
-                a.ref_column,
-                a.count_step,
-                a.slot,
-                a.done,
-                a.rows,
-                bias,
-                a.forced,
+                "numpy", None, a, a.slot, a.done, a.rows, bias, a.forced, fused.delta, fused.row_index, fused
             )
         if backend != "torch":
             raise ValueError(f"unknown backend '{backend}' (numpy or torch)")
@@ -630,21 +679,20 @@ class _Tables:
             "torch",
             torch.device(device) if device is not None else torch.device("cpu"),
             a,
-            t(a.next_state),
-            t(a.row_index),
-            t(a.ref_column),
-            t(a.count_step),
             t(a.slot),
             t(a.done, torch.bool),
             t(a.rows, torch.bool),
             t(bias, dtype or torch.float32),
             t(a.forced),
+            t(fused.delta),
+            t(fused.row_index),
+            fused,
             torch,
         )
 
     def asarray(self, x: np.ndarray) -> Any:
         if self.torch is None:
-            return x.copy()
+            return np.array(x)
         return self.torch.as_tensor(x).to(self.device)
 
     def bias(self, dtype: object) -> _Tables:
@@ -655,8 +703,10 @@ class _Tables:
 class BatchState:
     """The automaton state of a batch of sequences: state, remaining budget, reference counts.
 
-    Every operation is a few gathers over the batch (no Python loop over sequences or tokens, no
-    host synchronisation), on the arrays' own backend and device.
+    Every operation is a few whole-array calls into preallocated buffers (no Python loop over
+    sequences or tokens, no allocation, no host synchronisation), on the arrays' own backend and
+    device: ``advance`` is clip, add, gather, add; ``row`` is gather, shift, and, add (see
+    :class:`_Fused` for the registers).
 
     >>> from sslang import load_language
     >>> auto = build_automaton(load_language())
@@ -669,35 +719,67 @@ class BatchState:
 
     def __init__(self, tables: _Tables, state: Any, remaining: Any, counts: Any):
         self.tables = tables
-        self.state = state
-        self.remaining = remaining
-        self.counts = counts
-        self._rows: Any = None
-        self._buffer: Any = None
-        n = len(state)
-        if tables.backend == "torch":
-            import torch
-
-            self._lanes = torch.arange(n, device=tables.device)
+        f = tables.fused
+        state, remaining = np.asarray(state, dtype=np.int64), np.asarray(remaining, dtype=np.int64)
+        n, k = len(state), len(tables.automaton.counted)
+        regs = np.zeros((n, f.n_regs), dtype=np.int64)
+        regs[:, 0], regs[:, 1] = f.key[state], f.rkey[state] + remaining
+        regs[:, 2] = np.arange(n) * f.n_regs + f.cref[state]
+        if counts is not None:
+            regs[:, 3 : 3 + k] = np.asarray(counts)[:, :k]
+        v = tables.automaton.vocab_size
+        if tables.torch is not None:
+            torch, dev = tables.torch, tables.device
+            self._regs = tables.asarray(regs)
+            self._step = torch.empty_like(self._regs)
+            self._idx, self._row = (torch.empty(n, dtype=torch.int64, device=dev) for _ in range(2))
         else:
-            self._lanes = np.arange(n)
+            self._regs = regs
+            self._step = np.empty_like(self._regs)
+            self._idx, self._row = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+            self._lo, self._hi = np.full(n, -1, dtype=np.int64), np.full(n, v, dtype=np.int64)
+        # Views made once: the registers flat (cref indexes them) and the columns.
+        self._flat = self._regs.reshape(-1)
+        self._key, self._rkey, self._cref = self._regs[:, 0], self._regs[:, 1], self._regs[:, 2]
+        self._row_valid = False
+        self._buffer: Any = None
 
     def __len__(self) -> int:
-        return len(self.state)
+        return len(self._key)
 
     @property
     def automaton(self) -> Automaton:
         return self.tables.automaton
 
+    @property
+    def state(self) -> Any:
+        """The automaton state of each sequence ([B] int64)."""
+        s = self._key // self.tables.fused.stride  # key = state * stride + 1
+        return s if self.tables.torch is not None else s.astype(np.int64)
+
+    @property
+    def remaining(self) -> Any:
+        """Tokens left in each sequence's budget ([B]; negative past STOP)."""
+        f = self.tables.fused
+        return self._rkey - self.state * f.width - f.offset
+
+    @property
+    def counts(self) -> Any:
+        """Entities emitted per :attr:`Automaton.counted` command, and a last column of zeros ([B, C + 1])."""
+        return self._regs[:, 3:]
+
     def row(self) -> Any:
-        """The mask row of each sequence (an index into ``automaton.rows``)."""
-        if self._rows is None:
-            t = self.tables
-            r = t.row_index[self.state, self.remaining]
-            if self.counts is not None:
-                r = r + self.counts[self._lanes, t.ref_column[self.state]]
-            self._rows = r
-        return self._rows
+        """The mask row of each sequence (an index into ``automaton.rows``), valid until ``advance``."""
+        if not self._row_valid:
+            t, out = self.tables, self._row
+            if t.torch is not None:
+                torch = t.torch
+                torch.index_select(t.row_index, 0, self._rkey, out=out)
+                out.add_(torch.index_select(self._flat, 0, self._cref))
+            else:
+                np.add(t.row_index[self._rkey], self._flat[self._cref], out=out)
+            self._row_valid = True
+        return self._row
 
     def mask(self) -> Any:
         """Allowed tokens per sequence, bool [B, V]."""
@@ -724,23 +806,29 @@ class BatchState:
         if t.torch is not None:
             t.torch.index_select(bias, 0, self.row(), out=out)
             return out.add_(logits)
-        return np.add(bias[self.row()], logits, out=out)
+        bias.take(self.row(), 0, out, "clip")
+        return np.add(out, logits, out=out)
 
     def forced(self) -> Any:
         """The only allowed token of each sequence, or -1 where there is a choice."""
         return self.tables.forced[self.row()]
 
     def advance(self, tokens: Any) -> None:
-        """Consume one token per sequence ([B] ints). A token not allowed moves its sequence to REJECT."""
-        t = self.tables
-        s = t.next_state[self.state, tokens]
-        if self.counts is not None:
-            self.counts += t.count_step[s]
-        # Lockstep: every sequence spends one token; past STOP the rows ignore the budget (a negative
-        # remaining then indexes from the end of a row of equal entries).
-        self.remaining -= 1
-        self.state = s
-        self._rows = None
+        """Consume one token per sequence ([B] ints). A token the grammar does not allow (or outside
+        the vocabulary) moves its sequence to REJECT; the budget and reference windows are the mask's."""
+        t, idx = self.tables, self._idx
+        # Lockstep: every sequence spends one token (past STOP the rows ignore the budget).
+        if t.torch is not None:
+            t.torch.clamp(tokens, -1, self.automaton.vocab_size, out=idx)
+            idx.add_(self._key)
+            t.torch.index_select(t.delta, 0, idx, out=self._step)
+            self._regs.add_(self._step)
+        else:
+            _clip(tokens, self._lo, self._hi, out=idx)
+            np.add(idx, self._key, out=idx)
+            t.delta.take(idx, 0, self._step, "clip")  # in range by construction
+            np.add(self._regs, self._step, out=self._regs)
+        self._row_valid = False
 
     @property
     def slots(self) -> Any:
@@ -761,10 +849,23 @@ class BatchState:
 class Cursor:
     """One sequence's automaton state in Python scalars (see :meth:`Automaton.cursor`).
 
-    ``allowed()`` is a read-only view of the mask row (no copy); ``advance`` returns the new state.
+    A step is a few list lookups: :attr:`mask_row` (the current row of ``automaton.rows``, kept up
+    to date by ``advance``) is the mask; ``allowed()`` is a read-only view of it (no copy).
     """
 
-    __slots__ = ("_inc", "_ref", "automaton", "counts", "remaining", "state")
+    __slots__ = (
+        "_inc",
+        "_next",
+        "_ok",
+        "_ref",
+        "_reject",
+        "_rows",
+        "automaton",
+        "counts",
+        "mask_row",
+        "remaining",
+        "state",
+    )
 
     def __init__(self, automaton: Automaton, max_length: int, at_start: bool = True):
         if not 2 <= max_length <= automaton.max_length:
@@ -773,32 +874,37 @@ class Cursor:
         self.state = a.start_state if at_start else a.init
         self.remaining = max_length - 1 if at_start else max_length
         self.counts = [0] * (len(a.counted) + 1)
-        self._ref, self._inc = a._scalar_tables
+        self._next, self._ok, self._rows, self._ref, self._inc = a._scalar_tables()
+        self._reject = a.reject
+        self.mask_row = self._rows[self.state][self.remaining] + self.counts[self._ref[self.state]]
 
     def row(self) -> int:
-        a = self.automaton
-        return a.row_index.item(self.state, max(self.remaining, 0)) + self.counts[self._ref[self.state]]
+        return self.mask_row
 
     def allowed(self) -> np.ndarray:
         """The allowed tokens, bool [V] (a view of the table row)."""
-        return self.automaton.rows[self.row()]
+        return self.automaton.rows[self.mask_row]
 
     def allows(self, token: int) -> bool:
-        return 0 <= token < self.automaton.vocab_size and bool(self.automaton.rows.item(self.row(), token))
+        return 0 <= token < self.automaton.vocab_size and self._ok[self.mask_row][token] == 1
 
     def forced(self) -> int:
         """The only allowed token, or -1."""
-        return self.automaton.forced.item(self.row())
+        return self.automaton.forced.item(self.mask_row)
 
     def advance(self, token: int) -> int:
         """Consume ``token`` (REJECT when it is not allowed); return the new state."""
-        a = self.automaton
-        s = a.next_state.item(self.state, token) if self.allows(token) else a.reject
+        try:  # the mask row as bytes (1: allowed); a token >= V raises, a negative one must not wrap
+            s = self._next[self.state][token] if token >= 0 and self._ok[self.mask_row][token] else self._reject
+        except IndexError:
+            s = self._reject
         self.state = s
-        self.remaining -= 1
+        r = self.remaining = self.remaining - 1
         col = self._inc[s]
         if col >= 0:
             self.counts[col] += 1
+        # Past STOP the budget no longer matters (done rows are equal for every budget).
+        self.mask_row = self._rows[s][r if r > 0 else 0] + self.counts[self._ref[s]]
         return s
 
     @property

@@ -276,3 +276,39 @@ def test_build_from_a_tokenizer_directly() -> None:
     tok = load_language(LANGS["all"]).tokenizer("native")
     a = Automaton(tok)
     assert a.n_states == build_automaton(load_language(LANGS["all"])).n_states
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_fused_batch_registers_match_the_cursor(backend: str) -> None:
+    """The flat step tables keep state, budget and reference counts exactly as the cursor does."""
+    if backend == "torch":
+        torch = pytest.importorskip("torch")
+    a = automaton("all", "native")
+    rng = np.random.default_rng(5)
+    caps = rng.integers(2, 200, size=16)
+    batch = a.start(16, caps, backend=backend)
+    cursors = [a.cursor(int(c)) for c in caps]
+    for _ in range(200):
+        m = np.asarray(batch.mask())
+        pick = np.where(m, rng.random(m.shape), -1.0).argmax(axis=1)
+        batch.advance(torch.from_numpy(pick) if backend == "torch" else pick)
+        for c, t in zip(cursors, pick, strict=True):
+            c.advance(int(t))
+        assert np.asarray(batch.state).tolist() == [c.state for c in cursors]
+        assert np.asarray(batch.remaining).tolist() == [c.remaining for c in cursors]
+        assert np.asarray(batch.counts).tolist() == [c.counts for c in cursors]
+        assert np.asarray(batch.row()).tolist() == [c.row() for c in cursors]
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_tokens_outside_the_vocabulary_reject(backend: str) -> None:
+    a = automaton("all", "native")
+    tokens = np.array([-1, a.vocab_size, a.vocab_size + 7, a.tokenizer.part])
+    if backend == "torch":
+        torch = pytest.importorskip("torch")
+        tokens = torch.from_numpy(tokens)
+    batch = a.start(4, backend=backend)
+    batch.advance(tokens)
+    assert np.asarray(batch.rejected).tolist() == [True, True, True, False]
+    cur = a.cursor()
+    assert cur.advance(-1) == a.reject and not a.cursor().allows(a.vocab_size)
