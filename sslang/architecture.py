@@ -36,7 +36,7 @@ OFF_WALL = 0.3
 def wall(e: Entity, ctx: Context) -> list[Part]:
     """A box on the floor line a→b; ends that meet another wall grow by thickness/2 so corners close."""
     f = ctx.wall_frame(e)
-    if not all(math.isfinite(x) for x in (*f.a, *f.b, f.z0, f.height, f.thickness)):
+    if not all(map(math.isfinite, (*f.a, *f.b, f.z0, f.height, f.thickness))):
         ctx.warn(e, "a coordinate is not a finite number; skipped")
         return []
     if not f.length > MIN_WALL:
@@ -45,24 +45,24 @@ def wall(e: Entity, ctx: Context) -> list[Part]:
     if not f.height > 0:
         ctx.warn(e, "zero-height wall; skipped", "height")
         return []
-    a, b = f.a, f.b
+    # Plain floats, not 2-vectors: the same IEEE operations, without numpy's per-call cost.
+    (ax, ay), (bx, by) = f.a.tolist(), f.b.tolist()
     inside = ctx.options.wall_alignment == "inside"
     # Centred walls grow by half their thickness at a joint; inside-aligned ones by all of it,
     # which also closes the outer corner where two of them meet.
     grow = f.thickness if inside else f.thickness / 2
-    ext_a = grow if ctx.joint_count(*a) > 1 else 0.0
-    ext_b = grow if ctx.joint_count(*b) > 1 else 0.0
+    ext_a = grow if ctx.joint_count(ax, ay) > 1 else 0.0
+    ext_b = grow if ctx.joint_count(bx, by) > 1 else 0.0
     # Order the ends so a wall written b→a is the same part (duplicates then merge).
-    if (b[0], b[1]) < (a[0], a[1]):
-        a, b, ext_a, ext_b = b, a, ext_b, ext_a
-    u = (b - a) / f.length
-    start, end = a - u * ext_a, b + u * ext_b
-    mid = (start + end) / 2
+    if (bx, by) < (ax, ay):
+        ax, ay, bx, by, ext_a, ext_b = bx, by, ax, ay, ext_b, ext_a
+    ux, uy = (bx - ax) / f.length, (by - ay) / f.length
+    mx, my = ((ax - ux * ext_a) + (bx + ux * ext_b)) / 2, ((ay - uy * ext_a) + (by + uy * ext_b)) / 2
     if inside:
-        mid = mid + ctx.outward(e) * (f.thickness / 2)
-    return [
-        box((mid[0], mid[1], f.z0 + f.height / 2), (f.length + ext_a + ext_b, f.thickness, f.height), frame_matrix(u))
-    ]
+        out = ctx.outward(e)
+        mx, my = mx + float(out[0]) * (f.thickness / 2), my + float(out[1]) * (f.thickness / 2)
+    size = (f.length + ext_a + ext_b, f.thickness, f.height)
+    return [box((mx, my, f.z0 + f.height / 2), size, frame_matrix((ux, uy)))]
 
 
 def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None]:
@@ -93,8 +93,9 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
         f = ctx.wall_frame(host)
         if not f.length > MIN_WALL:
             continue
-        s = float(np.dot(p - f.a, f.u))
-        d = float(np.dot(p - f.a, f.n))
+        pa = p - f.a
+        s = float(np.dot(pa, f.u))
+        d = float(np.dot(pa, f.n))
         frame = frame or f
         if abs(d) > f.thickness / 2 + OFF_WALL:
             ctx.warn(e, f"is {abs(d):.2f} m off its wall {wid}; not cut", "position_x")
@@ -112,12 +113,10 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
             bot = f.z0 - margin
         if top >= f.z0 + f.height - 0.01:
             top = f.z0 + f.height + margin
-        c = f.a + f.u * s
-        cutters.append(
-            box(
-                (c[0], c[1], (bot + top) / 2), (w, reach * f.thickness + 2 * margin, top - bot), frame_matrix(f.u)
-            ).cut_from("make_wall", wid)
-        )
+        (ax, ay), (ux, uy) = f.a.tolist(), f.u.tolist()
+        centre = (ax + ux * s, ay + uy * s, (bot + top) / 2)
+        size = (w, reach * f.thickness + 2 * margin, top - bot)
+        cutters.append(box(centre, size, frame_matrix((ux, uy))).cut_from("make_wall", wid))
     if frame is None:
         return cutters, None
     info = {
@@ -146,19 +145,21 @@ def door_leaf(e: Entity, ctx: Context, info: dict, angle: float, hinge: str, dir
     """
     t = ctx.options.leaf_thickness
     gap = 0.005  # m between the leaf and the jambs, so the two never share a face
-    c = np.asarray(info["center"])
-    room = ctx.room_side(info["wall"]) if info["wall"] is not None else np.asarray(info["n"])
-    outward = -room
-    left = np.array([-outward[1], outward[0]])  # facing outward from inside, left is +90°
-    side = left if hinge == "left" else -left
-    swing = room if direction == "in" else -room
+    # 2-vectors as float pairs: the same IEEE operations as numpy's, without its per-call cost.
+    cx, cy = (float(v) for v in info["center"])
+    room = ctx.room_side(info["wall"]) if info["wall"] is not None else info["n"]
+    rx, ry = float(room[0]), float(room[1])
+    ox, oy = -rx, -ry  # outward
+    sx, sy = (-oy, ox) if hinge == "left" else (oy, -ox)  # facing outward from inside, left is +90°
+    wx, wy = (rx, ry) if direction == "in" else (-rx, -ry)  # the swing
     w = info["width"] - 2 * gap
-    hinge_pt = c + side * (w / 2)
-    closed = -side  # from the hinge toward the far jamb
-    along = closed * math.cos(angle) + swing * math.sin(angle)
-    centre = hinge_pt + along * (w / 2)
+    hx, hy = cx + sx * (w / 2), cy + sy * (w / 2)  # the hinge
+    kx, ky = -sx, -sy  # closed: from the hinge toward the far jamb
+    cos, sin = math.cos(angle), math.sin(angle)
+    ax, ay = kx * cos + wx * sin, ky * cos + wy * sin  # along the leaf
     z0, z1 = info["z0"] + gap, info["z1"] - gap
-    return box((centre[0], centre[1], (z0 + z1) / 2), (w, t, z1 - z0), frame_matrix(along)).tagged("leaf")
+    centre = (hx + ax * (w / 2), hy + ay * (w / 2), (z0 + z1) / 2)
+    return box(centre, (w, t, z1 - z0), frame_matrix((ax, ay))).tagged("leaf")
 
 
 def door(e: Entity, ctx: Context) -> list[Part]:

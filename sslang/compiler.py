@@ -154,8 +154,12 @@ def node_name(entity: Entity, ordinal: int = 0) -> str:
     >>> node_name(e)
     'wall_3'
     """
-    short = entity.command[5:] if entity.command.startswith("make_") else entity.command
-    return f"{short}_{entity.id if entity.id is not None else ordinal}"
+    return _node_name(entity.command, entity.id, ordinal)
+
+
+def _node_name(command: str, id: object, ordinal: int) -> str:
+    short = command[5:] if command.startswith("make_") else command
+    return f"{short}_{id if id is not None else ordinal}"
 
 
 # -- the context geometry functions see --------------------------------------------
@@ -175,6 +179,19 @@ class WallFrame:
     thickness: float
 
 
+def _entity_ids(entities: Sequence[Entity]) -> list[object]:
+    # Entity.id searches its declaration's parameters on every call: look up the slot once per command.
+    slot: dict[str, int | None] = {}
+    out = []
+    for e in entities:
+        k = slot.get(e.command, -1)
+        if k == -1:
+            p = e.decl.ident
+            k = slot[e.command] = None if p is None else e.decl.index(p.key)
+        out.append(None if k is None else e.values[k])
+    return out
+
+
 class Context:
     """What a geometry function may ask: options, referenced entities, wall frames, warnings."""
 
@@ -182,12 +199,19 @@ class Context:
         self.scene = scene
         self.options = options
         self.diagnostics: list[Diagnostic] = []
+        #: each entity's id (None without one), in scene order
+        self.ids = _entity_ids(scene.entities)
         self._by_id: dict[tuple[str, int], Entity] = {}
-        for e in scene:
-            if e.id is not None:
-                self._by_id.setdefault((e.command, int(e.id)), e)
+        for e, i in zip(scene.entities, self.ids, strict=True):
+            if i is not None:
+                self._by_id.setdefault((e.command, int(i)), e)  # type: ignore[call-overload]
         self._joints: dict[tuple[float, float], int] | None = None
         self._loops: list[list[tuple[Entity, bool]]] | None = None
+        # Per-entity memos (walls are asked for by every opening that cuts them), keyed by id()
+        # with the entity kept alongside, so that an id can never be reused for another one.
+        self._frames: dict[int, tuple[Entity, WallFrame]] = {}
+        self._room_sides: dict[int, tuple[Entity, np.ndarray]] = {}
+        self._loop_of: dict[int, tuple[bool, bool]] | None = None
 
     def warn(self, entity: Entity, message: str, key: str | None = None) -> None:
         """Report a problem with ``entity`` (file:line:col, naming it)."""
@@ -207,25 +231,37 @@ class Context:
         return t if t > 0 else self.options.default_thickness
 
     def wall_frame(self, wall: Entity) -> WallFrame:
-        """The frame of a straight wall (``make_wall``-like: a_*, b_*, height, thickness)."""
-        a = np.array([wall["a_x"], wall["a_y"]], dtype=float)
-        b = np.array([wall["b_x"], wall["b_y"]], dtype=float)
-        d = b - a
-        length = float(np.hypot(*d))
-        u = d / length if length > 0 else np.array([1.0, 0.0])
-        n = np.array([-u[1], u[0]])
+        """The frame of a straight wall (``make_wall``-like: a_*, b_*, height, thickness).
+
+        Computed once per wall; its arrays are read-only (shared by every caller).
+        """
+        hit = self._frames.get(id(wall))
+        if hit is not None and hit[0] is wall:
+            return hit[1]
+        ax, ay, bx, by = float(wall["a_x"]), float(wall["a_y"]), float(wall["b_x"]), float(wall["b_y"])
+        dx, dy = bx - ax, by - ay
+        length = float(np.hypot(dx, dy))
+        ux, uy = (dx / length, dy / length) if length > 0 else (1.0, 0.0)
+        a, b, u, n = np.array((ax, ay)), np.array((bx, by)), np.array((ux, uy)), np.array((-uy, ux))
+        for v in (a, b, u, n):
+            v.flags.writeable = False
         z0 = float(min(wall["a_z"], wall["b_z"]))
-        return WallFrame(a, b, u, n, length, z0, float(wall["height"]), self.thickness(wall))
+        frame = WallFrame(a, b, u, n, length, z0, float(wall["height"]), self.thickness(wall))
+        self._frames[id(wall)] = (wall, frame)
+        return frame
 
     def joint_count(self, x: float, y: float) -> int:
         """How many walls (entities with a_x, a_y, b_x, b_y) end at (x, y) (within 1 mm)."""
         if self._joints is None:
             self._joints = {}
+            has_ends: dict[str, bool] = {}  # by command
             for w in self.scene:
-                if w.decl.param("b_y") is None or w.decl.param("a_x") is None:
+                ok = has_ends.get(w.command)
+                if ok is None:
+                    ok = has_ends[w.command] = w.decl.param("b_y") is not None and w.decl.param("a_x") is not None
+                if not ok:
                     continue
-                for k in ("a", "b"):
-                    p = _key(w[f"{k}_x"], w[f"{k}_y"])
+                for p in (_key(w["a_x"], w["a_y"]), _key(w["b_x"], w["b_y"])):
                     self._joints[p] = self._joints.get(p, 0) + 1
         return self._joints.get(_key(x, y), 0)
 
@@ -236,7 +272,11 @@ class Context:
         extension walls such as ``make_curved_wall``, which count by their chord).
         """
         if self._loops is None:
-            self._loops = _wall_loops([e for e in self.scene if _is_wall_like(e)])
+            like: dict[str, bool] = {}  # by command
+            for e in self.scene:
+                if e.command not in like:
+                    like[e.command] = _is_wall_like(e)
+            self._loops = _wall_loops([e for e in self.scene if like[e.command]])
         return self._loops
 
     def outward(self, wall: Entity) -> np.ndarray:
@@ -250,20 +290,33 @@ class Context:
         The room is the closed wall loop the wall belongs to; a wall in no loop
         faces the centre of all walls.
         """
+        hit = self._room_sides.get(id(wall))
+        if hit is not None and hit[0] is wall:
+            return hit[1]
+        side = self._room_side(wall)
+        side.flags.writeable = False
+        self._room_sides[id(wall)] = (wall, side)
+        return side
+
+    def _room_side(self, wall: Entity) -> np.ndarray:
         f = self.wall_frame(wall)
-        for loop in self.loops():
-            for w, _rev in loop:
-                if w is wall:
-                    poly = _loop_polygon(loop)
-                    ccw = _signed_area(poly) > 0
-                    rev = _rev
-                    # Walking the loop counter-clockwise, the room is on the left.
-                    left_is_in = ccw != rev
-                    return f.n if left_is_in else -f.n
+        if self._loop_of is None:
+            # The first loop a wall appears in: is that loop counter-clockwise, is the wall reversed?
+            self._loop_of = {}
+            for loop in self.loops():
+                ccw = _signed_area(_loop_polygon(loop)) > 0
+                for w, rev in loop:
+                    self._loop_of.setdefault(id(w), (ccw, rev))
+        found = self._loop_of.get(id(wall))
+        if found is not None:
+            ccw, rev = found
+            # Walking the loop counter-clockwise, the room is on the left.
+            left_is_in = ccw != rev
+            return f.n.copy() if left_is_in else -f.n
         pts = [(w[f"{k}_x"], w[f"{k}_y"]) for w in self.scene.of("make_wall") for k in ("a", "b")]
         c = np.mean(np.asarray(pts, dtype=float), axis=0) if pts else f.a
         mid = (f.a + f.b) / 2
-        return f.n if float(np.dot(c - mid, f.n)) >= 0 else -f.n
+        return f.n.copy() if float(np.dot(c - mid, f.n)) >= 0 else -f.n
 
 
 _WALL_KEYS = ("a_x", "a_y", "b_x", "b_y", "height")
@@ -274,23 +327,26 @@ def _is_wall_like(e: Entity) -> bool:
 
 
 def _key(x: object, y: object) -> tuple[float, float]:
-    if not _finite(x, y):  # type: ignore[arg-type]
+    x, y = float(x), float(y)  # type: ignore[arg-type]
+    if not (math.isfinite(x) and math.isfinite(y)):
         return (math.inf, math.inf)
-    return (round(float(x) * 1000) / 1000, round(float(y) * 1000) / 1000)  # type: ignore[arg-type]
+    return (round(x * 1000) / 1000, round(y * 1000) / 1000)
 
 
 def _wall_loops(walls: Sequence[Entity]) -> list[list[tuple[Entity, bool]]]:
     # Components of the endpoint graph in which every corner joins exactly two walls.
+    key = {id(w): {k: _key(w[f"{k}_x"], w[f"{k}_y"]) for k in ("a", "b")} for w in walls}
     ends: dict[tuple[float, float], list[tuple[Entity, str]]] = {}
     for w in walls:
-        if _key(w["a_x"], w["a_y"]) == _key(w["b_x"], w["b_y"]):
+        kw = key[id(w)]
+        if kw["a"] == kw["b"]:
             continue
         for k in ("a", "b"):
-            ends.setdefault(_key(w[f"{k}_x"], w[f"{k}_y"]), []).append((w, k))
+            ends.setdefault(kw[k], []).append((w, k))
     used: set[int] = set()
     loops = []
     for w in walls:
-        if id(w) in used or _key(w["a_x"], w["a_y"]) == _key(w["b_x"], w["b_y"]):
+        if id(w) in used or key[id(w)]["a"] == key[id(w)]["b"]:
             continue
         loop: list[tuple[Entity, bool]] = []
         cur, rev = w, False
@@ -299,7 +355,7 @@ def _wall_loops(walls: Sequence[Entity]) -> list[list[tuple[Entity, bool]]]:
             loop.append((cur, rev))
             used.add(id(cur))
             end = "a" if rev else "b"
-            at = ends[_key(cur[f"{end}_x"], cur[f"{end}_y"])]
+            at = ends[key[id(cur)][end]]
             if len(at) != 2:
                 ok = False
                 break
@@ -397,16 +453,23 @@ class CompiledScene:
 # -- evaluation -------------------------------------------------------------------
 
 
-def _manifold(part: Part, segments: int) -> Manifold:
-    from manifold3d import CrossSection, FillRule, Manifold
+@lru_cache(maxsize=1)
+def _kernel() -> ModuleType:
+    # manifold3d, imported on first use (an import statement per primitive costs a microsecond)
+    import manifold3d
 
+    return manifold3d
+
+
+def _manifold(part: Part, segments: int) -> Manifold:
+    mf = _kernel()
     if part.shape == "box":
-        m = Manifold.cube(part.size, center=True)
+        m = mf.Manifold.cube(part.size, center=True)
     elif part.shape == "cylinder":
         r, _, h = part.size
-        m = Manifold.cylinder(h, r, r, circular_segments=segments, center=True)
+        m = mf.Manifold.cylinder(h, r, r, circular_segments=segments, center=True)
     elif part.shape == "prism":
-        cs = CrossSection([list(part.polygon)], FillRule.NonZero)
+        cs = mf.CrossSection([list(part.polygon)], mf.FillRule.NonZero)
         m = cs.extrude(part.size[2])
     else:
         raise SslangError(f"unknown part shape {part.shape!r}")
@@ -425,12 +488,13 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
     table, colors = _tables(scene.language)
     ctx = Context(scene, opts)
     entities = scene.entities
+    ids = ctx.ids
     labels: dict[int, str] = {}
     ordinals: dict[str, int] = {}
     for i, e in enumerate(entities):
         k = ordinals.get(e.command, 0)
         ordinals[e.command] = k + 1
-        labels[i] = node_name(e, k)
+        labels[i] = _node_name(e.command, ids[i], k)
 
     # 1. parts, checked one by one against their entity
     parts: list[tuple[int, Part]] = []
@@ -463,12 +527,17 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
             e = entities[i]
             ctx.warn(e, f"duplicates {labels[seen[key]]} (line {first.line}); merged")
             dropped.add(i)
-            if e.id is not None and first.id is not None:
-                alias[(e.command, int(e.id))] = (first.command, int(first.id))
+            if ids[i] is not None and ids[seen[key]] is not None:
+                alias[(e.command, int(ids[i]))] = (first.command, int(ids[seen[key]]))  # type: ignore[arg-type]
         else:
             seen[key] = i
-    parts = [(i, p) for i, p in parts if i not in dropped]
-    index_of = {(e.command, int(e.id)): i for i, e in enumerate(entities) if e.id is not None and i not in dropped}
+    if dropped:
+        parts = [(i, p) for i, p in parts if i not in dropped]
+    index_of = {
+        (e.command, int(ids[i])): i  # type: ignore[arg-type]
+        for i, e in enumerate(entities)
+        if ids[i] is not None and i not in dropped
+    }
     for (c, a), (c2, b) in alias.items():
         index_of[(c, a)] = index_of[(c2, b)]
 
@@ -494,10 +563,13 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
 
     # 4. one lazy CSG expression per node, forced once
     origin_of: dict[int, int] = {}
+    no_error = Error.NoError
+    segments = opts.segments
+    color_of = _Colors(colors)
 
     def prim(i: int, p: Part) -> Manifold | None:
-        m = _manifold(p, opts.segments)
-        if m.status() != Error.NoError or m.is_empty():
+        m = _manifold(p, segments)
+        if m.status() != no_error or m.is_empty():
             ctx.warn(entities[i], f"invalid primitive ({m.status()}); skipped")
             return None
         m = m.as_original()
@@ -507,39 +579,36 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
     nodes: dict[str, Node] = {}
     forced: dict[str, Manifold] = {}
     for h in node_ids:
-        body = [(i, p) for i, p in own.get(h, [])]
         extra = joined.get(h, [])
-        if any(p.replace for _, p in extra):
-            body = []
-        solid_parts = tuple(p for _, p in body + extra)
-        cut_parts = tuple(p for _, p in cuts.get(h, []))
-        solids = [m for m in (prim(i, p) for i, p in body + extra) if m is not None]
+        members_parts = extra if any(p.replace for _, p in extra) else own.get(h, []) + extra
+        host_cuts = cuts.get(h, [])
+        solids = [m for m in (prim(i, p) for i, p in members_parts) if m is not None]
         if not solids:
             continue
         solid = solids[0] if len(solids) == 1 else Manifold.batch_boolean(solids, OpType.Add)
-        cutters = [m for m in (prim(i, p) for i, p in cuts.get(h, [])) if m is not None]
+        cutters = [m for m in (prim(i, p) for i, p in host_cuts) if m is not None]
         if cutters:
             solid = Manifold.batch_boolean([solid, *cutters], OpType.Subtract)
-        if solid.status() != Error.NoError:
+        if solid.status() != no_error:
             raise SslangError(f"{labels[h]}: the CSG kernel failed ({solid.status()})")
         if solid.is_empty():
             ctx.warn(entities[h], "its openings remove the whole solid; skipped")
             continue
         verts, faces, face_entity = mesh_arrays(solid, origin_of, h)
         e = entities[h]
-        members = tuple(sorted({i for i, _ in extra} - {h}))
+        members = tuple(sorted({i for i, _ in extra} - {h})) if extra else ()
         nodes[labels[h]] = Node(
             labels[h],
             e,
             verts,
             faces,
             face_entity,
-            _color(e, colors),
+            color_of(e),
             members,
             float(solid.volume()),
             solid.genus(),
-            solid_parts,
-            cut_parts,
+            tuple(p for _, p in members_parts),
+            tuple(p for _, p in host_cuts),
         )
         forced[labels[h]] = solid
 
@@ -547,14 +616,16 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         _slabs(ctx, nodes, entities)
 
     # 5. nothing unchecked is handed out: slivers are repaired, anything else is a bug
-    for name in check_watertight({n: (node.vertices, node.faces) for n, node in nodes.items()}):
+    flagged = check_watertight({n: (node.vertices, node.faces) for n, node in nodes.items()})
+    for name in flagged:
         node = nodes[name]
         if name not in forced:
             continue
         node.vertices, node.faces, node.face_entity, forced[name] = repair_slivers(
             forced[name], node.vertices, node.faces, node.face_entity
         )
-    bad = check_watertight({n: (node.vertices, node.faces) for n, node in nodes.items()})
+    # Only the flagged meshes changed (or may still be open): check them again.
+    bad = check_watertight({n: (nodes[n].vertices, nodes[n].faces) for n in flagged})
     if bad:
         raise SslangError("not watertight after compiling (a bug; please report the scene): " + ", ".join(bad))
     warnings = tuple(ctx.diagnostics)
@@ -569,7 +640,7 @@ def mesh_arrays(solid: Manifold, origin_of: Mapping[int, int], default: int) -> 
     verts = np.asarray(mesh.vert_properties, dtype=float)[:, :3]
     faces = np.asarray(mesh.tri_verts, dtype=np.int64).reshape(-1, 3)
     labels = np.full(len(faces), default, dtype=np.int64)
-    runs = list(mesh.run_index)
+    runs = mesh.run_index
     for r, oid in enumerate(mesh.run_original_id):
         labels[runs[r] // 3 : runs[r + 1] // 3] = origin_of.get(int(oid), default)
     return verts, faces, labels
@@ -628,6 +699,30 @@ def _slabs(ctx: Context, nodes: dict[str, Node], entities: Sequence[Entity]) -> 
                 float(m.volume()),
                 m.genus(),
             )
+
+
+class _Colors:
+    """``_color`` memoised per declaration (and class label): one scan of a command's parameters."""
+
+    def __init__(self, colors: Mapping[str, tuple]):
+        self.colors = colors
+        self._label_at: dict[int, tuple[object, int | None]] = {}  # id(decl) → (decl, Label index)
+        self._memo: dict[tuple, tuple[int, int, int, int]] = {}
+
+    def __call__(self, e: Entity) -> tuple[int, int, int, int]:
+        decl = e.decl
+        hit = self._label_at.get(id(decl))
+        if hit is None or hit[0] is not decl:
+            from .values import Label
+
+            at = next((k for k, p in enumerate(decl.params) if isinstance(p.type, Label)), None)
+            hit = self._label_at[id(decl)] = (decl, at)
+        at = hit[1]
+        key = (id(decl), None if at is None else str(e.values[at]))
+        c = self._memo.get(key)
+        if c is None:
+            c = self._memo[key] = _color(e, self.colors)
+        return c
 
 
 def _color(e: Entity, colors: Mapping[str, tuple]) -> tuple[int, int, int, int]:
@@ -691,36 +786,55 @@ def check_watertight(meshes: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> lis
     names = list(meshes)
     if not names:
         return []
-    vs, fs, owner = [], [], []
-    off = 0
-    bad = np.zeros(len(names), dtype=bool)
-    for k, name in enumerate(names):
-        v, f = meshes[name]
-        if len(f) == 0:
-            bad[k] = True
-        v32 = np.asarray(v, dtype=np.float32).reshape(-1, 3) + np.float32(0.0)  # -0.0 merges with 0.0
-        vs.append(np.c_[v32, np.full(len(v32), k, dtype=np.float32)])
-        fs.append(np.asarray(f, dtype=np.int64).reshape(-1, 3) + off)
-        owner.append(np.full(len(fs[-1]), k))
-        off += len(v32)
-    verts = np.ascontiguousarray(np.concatenate(vs), dtype=np.float32)
-    faces = np.concatenate(fs)
-    own = np.concatenate(owner)
-    if len(faces):
-        _, inv = np.unique(verts.view(np.dtype((np.void, 16))).ravel(), return_inverse=True)
-        ff = inv.reshape(-1)[faces]
-        deg = (ff[:, 0] == ff[:, 1]) | (ff[:, 1] == ff[:, 2]) | (ff[:, 0] == ff[:, 2])
-        bad[own[deg]] = True
-        directed = np.concatenate([ff[:, [0, 1]], ff[:, [1, 2]], ff[:, [2, 0]]])
-        edge_owner = np.tile(own, 3)
-        n = int(inv.max()) + 1
-        code = directed[:, 0] * n + directed[:, 1]
-        u, idx, counts = np.unique(code, return_inverse=True, return_counts=True)
-        bad[edge_owner[counts[idx.reshape(-1)] != 1]] = True
-        paired = np.isin(directed[:, 1] * n + directed[:, 0], u)
-        bad[edge_owner[~paired]] = True
+    vs = [np.asarray(meshes[n][0]).reshape(-1, 3) for n in names]
+    fs = [np.asarray(meshes[n][1]).reshape(-1, 3) for n in names]
+    nv = np.array([len(v) for v in vs])
+    nf = np.array([len(f) for f in fs])
+    bad = nf == 0
+    if not nf.any():
+        return [name for k, name in enumerate(names) if bad[k]]
+    # One pass over all meshes: vertices of mesh k are tagged k, so meshes never share one.
+    v32 = np.concatenate(vs, dtype=np.float32, casting="unsafe") + np.float32(0.0)  # -0.0 merges with 0.0
+    faces = np.concatenate(fs, dtype=np.int64, casting="unsafe")
+    faces += np.repeat(np.cumsum(nv) - nv, nf)[:, None]
+    own = np.repeat(np.arange(len(names)), nf)
+    # Merge vertices as a float32 reader does: equal bits (and mesh) are one vertex. The key
+    # is (x, y, z, mesh) packed into two uint64, sorted together.
+    bits = v32.view(np.uint32).astype(np.uint64)
+    lo = bits[:, 0] | (bits[:, 1] << np.uint64(32))
+    hi = bits[:, 2] | (np.repeat(np.arange(len(names), dtype=np.uint64), nv) << np.uint64(32))
+    order = np.lexsort((lo, hi))
+    lo, hi = lo[order], hi[order]
+    step = np.ones(len(order), dtype=bool)
+    step[1:] = (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])
+    inv = np.empty(len(order), dtype=np.int64)
+    inv[order] = np.cumsum(step) - 1
+    n = int(inv[order[-1]]) + 1
+    ff = inv[faces]
+    deg = (ff[:, 0] == ff[:, 1]) | (ff[:, 1] == ff[:, 2]) | (ff[:, 0] == ff[:, 2])
+    bad[own[deg]] = True
+    # Closed and consistently oriented: every directed edge once, and its reverse once.
+    a = ff.ravel()
+    b = ff[:, [1, 2, 0]].ravel()
+    # Fast path (a good mesh): sorted by undirected edge, with the direction in the low bit,
+    # the edges come in pairs (a→b, b→a) of one undirected edge each.
+    und = np.sort((np.minimum(a, b) * n + np.maximum(a, b)) * 2 + (a > b))
+    if len(und) % 2 == 0:
+        first, second = und[0::2], und[1::2]
+        if (
+            np.array_equal(first >> 1, second >> 1)
+            and not (first & 1).any()
+            and (second & 1).all()
+            and not (second[:-1] >> 1 == first[1:] >> 1).any()
+        ):
+            return [name for k, name in enumerate(names) if bad[k]]
+    edge_owner = np.repeat(own, 3)
+    codes = a * n + b
+    rank = np.argsort(codes)
+    code = codes[rank]
+    dup = code[1:] == code[:-1]
+    bad[edge_owner[rank[1:][dup]]] = True
+    rev = b * n + a
+    at = np.minimum(np.searchsorted(code, rev), len(code) - 1)
+    bad[edge_owner[code[at] != rev]] = True
     return [name for k, name in enumerate(names) if bad[k]]
-
-
-def _finite(*xs: float) -> bool:
-    return all(math.isfinite(float(x)) for x in xs)

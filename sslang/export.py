@@ -47,11 +47,11 @@ def _provenance(model: CompiledScene, face_entity: np.ndarray) -> list[list[obje
     runs: list[list[object]] = []
     if len(face_entity) == 0:
         return runs
-    change = np.flatnonzero(np.diff(face_entity)) + 1
-    starts = np.r_[0, change]
-    ends = np.r_[change, len(face_entity)]
-    for s, e in zip(starts, ends, strict=True):
-        runs.append([int(s), int(e - s), model.label(int(face_entity[s]))])
+    # Python ints from the start: np.r_ and numpy scalars cost more than the whole loop.
+    bounds = [0, *(np.flatnonzero(np.diff(face_entity)) + 1).tolist(), len(face_entity)]
+    ents = face_entity[bounds[:-1]].tolist()
+    for s, e, ent in zip(bounds[:-1], bounds[1:], ents, strict=True):
+        runs.append([s, e - s, model.label(int(ent))])
     return runs
 
 

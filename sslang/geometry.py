@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -53,7 +53,16 @@ __all__ = [
 SNAP = 1e-6
 
 Matrix = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-IDENTITY: Matrix = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+class _Clean(tuple):
+    """A rotation :func:`_clean_matrix` already made (equal to, and printed as, the plain tuple):
+    ``box(c, s, frame_matrix(u))`` then cleans it once, not twice."""
+
+    __slots__ = ()
+
+
+IDENTITY: Matrix = _Clean(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))  # type: ignore[assignment]
 
 
 @dataclass(frozen=True)
@@ -104,21 +113,22 @@ class Part:
     @property
     def matrix(self) -> np.ndarray:
         """The 3×4 ``[R | t]`` placing the local frame."""
-        m = np.zeros((3, 4))
-        m[:, :3] = self.rotation
-        m[:, 3] = self.center
-        return m
+        (a, b, c), (d, e, f), (g, h, i) = self.rotation
+        x, y, z = self.center
+        return np.array(((a, b, c, x), (d, e, f, y), (g, h, i, z)), dtype=float)
 
     def problem(self) -> str:
         """Why the part cannot be a solid ("" when it can): zero or non-finite sizes, a bad polygon."""
-        nums = [*self.size, *self.center, *(x for row in self.rotation for x in row)]
-        if not all(math.isfinite(x) for x in nums):
+        (a, b, c), (d, e, f), (g, h, i) = self.rotation
+        if not all(map(math.isfinite, (*self.size, *self.center, a, b, c, d, e, f, g, h, i))):
             return "a coordinate or size is not a finite number"
         if self.shape == "prism":
             if len(self.polygon) < 3 or abs(_area(self.polygon)) < 1e-9:
                 return "its outline has no area"
             if self.size[2] <= SNAP:
                 return "its height is zero"
+            return ""
+        if min(self.size) > SNAP:
             return ""
         small = [a for a, s in zip("xyz", self.size, strict=True) if s <= SNAP]
         if small:
@@ -145,28 +155,73 @@ class Part:
         return _hull(world[:, :2])
 
 
-def _replace(p: Part, **kw: object) -> Part:
-    return replace(p, **kw)  # type: ignore[arg-type]
+def _replace(
+    p: Part,
+    *,
+    role: str | None = None,
+    targets: tuple[tuple[str, int], ...] | None = None,
+    replace: bool | None = None,
+    tag: str | None = None,
+) -> Part:
+    # Direct construction: dataclasses.replace costs as much again as building the part.
+    return Part(
+        p.shape,
+        p.size,
+        p.center,
+        p.rotation,
+        p.polygon,
+        p.role if role is None else role,
+        p.targets if targets is None else targets,
+        p.replace if replace is None else replace,
+        p.tag if tag is None else tag,
+    )
 
 
 #: A command's geometry: the parts of one entity, given the compile context.
 GeometryFn = Callable[["Entity", "Context"], "Part | Sequence[Part] | None"]
 
 
-def _snap(x: float) -> float:
-    return round(float(x) / SNAP) * SNAP if math.isfinite(x) else float(x)
+#: grid steps per metre
+_STEPS = round(1 / SNAP)
+
+
+def _snapped(x: float) -> float:
+    """``x`` on the SNAP grid, as ``round(round(x / SNAP) * SNAP, 9)``: the nearest float to k µm."""
+    x = float(x)
+    if not math.isfinite(x):
+        return round(x, 9)  # a new nan object, as before (tuples holding the same nan compare equal)
+    k = round(x / SNAP)
+    # k / 10**6 is that float (checked for every |k| < 3e6 and 6e6 random |k| < 1e12), at a
+    # third of the cost of round(., 9); beyond 1e6 m keep the slow form.
+    return k / _STEPS if -(10**12) < k < 10**12 else round(k * SNAP, 9)
 
 
 def _snap3(v: Iterable[float]) -> tuple[float, float, float]:
-    a, b, c = (float(x) for x in v)
-    return (round(_snap(a), 9), round(_snap(b), 9), round(_snap(c), 9))
+    a, b, c = v
+    return (_snapped(a), _snapped(b), _snapped(c))
+
+
+def _clean(x: float) -> float:
+    # Exactly numpy's round(x, 12) (scale, round half to even, unscale), tiny values to 0.
+    if -1e-12 < x < 1e-12:
+        return 0.0
+    y = x * 1e12
+    return round(y) / 1e12 if math.isfinite(y) else y / 1e12
 
 
 def _clean_matrix(r: object) -> Matrix:
-    m = np.asarray(r, dtype=float).reshape(3, 3)
-    # Cosines like cos(pi/2) = 6e-17 become exact zeros: axis-aligned stays axis-aligned.
-    m = np.where(np.abs(m) < 1e-12, 0.0, np.round(m, 12))
-    return tuple(tuple(float(x) for x in row) for row in m)  # type: ignore[return-value]
+    """The 3×3 rotation as nested float tuples, cosines like cos(pi/2) = 6e-17 made exact zeros
+    (axis-aligned stays axis-aligned) and the rest rounded to 12 decimals."""
+    if type(r) is _Clean:
+        return r  # type: ignore[return-value]
+    if isinstance(r, np.ndarray):
+        r = r.tolist()
+    try:
+        (a, b, c), (d, e, f), (g, h, i) = r  # type: ignore[misc]
+    except (TypeError, ValueError):  # anything else numpy reads as 3×3 (a flat 9, ...)
+        (a, b, c), (d, e, f), (g, h, i) = np.asarray(r, dtype=float).reshape(3, 3).tolist()
+    a, b, c, d, e, f, g, h, i = map(_clean, map(float, (a, b, c, d, e, f, g, h, i)))
+    return _Clean(((a, b, c), (d, e, f), (g, h, i)))  # type: ignore[return-value]
 
 
 def box(center: Sequence[float], size: Sequence[float], rotation: object = IDENTITY) -> Part:
@@ -194,7 +249,7 @@ def prism(polygon: Sequence[Sequence[float]], z0: float, height: float) -> Part:
     >>> p.polygon[0], p.volume
     ((1.0, 0.0), 1.0)
     """
-    pts = [(round(_snap(x), 9), round(_snap(y), 9)) for x, y in polygon]
+    pts = [(_snapped(x), _snapped(y)) for x, y in polygon]
     pts = [p for i, p in enumerate(pts) if p != pts[i - 1]] if len(pts) > 1 else pts
     if _area(pts) < 0:
         pts.reverse()
@@ -203,8 +258,7 @@ def prism(polygon: Sequence[Sequence[float]], z0: float, height: float) -> Part:
 
 def yaw_matrix(angle: float) -> Matrix:
     """Rotation about z by ``angle`` radians."""
-    c, s = math.cos(angle), math.sin(angle)
-    return _clean_matrix(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+    return _planar(math.cos(angle), math.sin(angle))
 
 
 def frame_matrix(direction: Sequence[float]) -> Matrix:
@@ -218,7 +272,13 @@ def frame_matrix(direction: Sequence[float]) -> Matrix:
     dx, dy = float(direction[0]), float(direction[1])
     n = math.hypot(dx, dy)
     ux, uy = (dx / n, dy / n) if n > 0 else (1.0, 0.0)
-    return _clean_matrix(((ux, -uy, 0.0), (uy, ux, 0.0), (0.0, 0.0, 1.0)))
+    return _planar(ux, uy)
+
+
+def _planar(c: float, s: float) -> Matrix:
+    # _clean_matrix of ((c, -s, 0), (s, c, 0), (0, 0, 1)), cleaning only the three distinct entries.
+    c, s, ms = _clean(c), _clean(s), _clean(-s)
+    return _Clean(((c, ms, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))  # type: ignore[return-value]
 
 
 def euler_matrix(ax: float, ay: float, az: float) -> Matrix:
