@@ -24,8 +24,6 @@ original id remembered, so each output triangle knows which entity it came from
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -93,32 +91,13 @@ class CompileOptions:
 # -- dispatch ------------------------------------------------------------------
 
 
-def _load_module(name: str) -> ModuleType:
-    if name.endswith(".py") or "/" in name or "\\" in name:
-        path = Path(name)
-        key = f"sslang_user_ext_{path.stem}_{zlib.crc32(str(path.resolve()).encode()):08x}"
-        spec = importlib.util.spec_from_file_location(key, path)
-        if spec is None or spec.loader is None:
-            raise SslangError(f"cannot load extension module {name}")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
-    return importlib.import_module(name)
-
-
 @lru_cache(maxsize=64)
 def _tables(language: Language) -> tuple[dict[str, GeometryFn | None], dict[str, tuple]]:
     from . import architecture
 
     geometry: dict[str, GeometryFn | None] = dict(architecture.GEOMETRY)
     colors: dict[str, tuple] = dict(architecture.COLOR)
-    for ext, modname in language.modules.items():
-        try:
-            mod = _load_module(modname)
-        except SslangError:
-            raise
-        except Exception as e:  # a user's module failing to import is their error, reported by name
-            raise SslangError(f"extension '{ext}': cannot import {modname}: {e}") from e
+    for _ext, mod in language.extension_modules():
         geometry.update(getattr(mod, "GEOMETRY", {}))
         colors.update(getattr(mod, "COLOR", {}))
     missing = [c for c in language.commands if c not in geometry]

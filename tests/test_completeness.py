@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import ALL_EXTENSIONS
 
@@ -67,6 +68,25 @@ def test_every_command_has_parser_writer_and_tokenizer_entries(selection):
     assert lang.lark.parse(text)
     back = native.detokenize(native.tokenize(scene).tokens)
     assert [e.command for e in back] == list(lang.order)
+
+
+@pytest.mark.parametrize("selection", list(LANGUAGES), ids=list(LANGUAGES))
+def test_every_command_has_geometry_a_sampler_and_decoding_states(selection):
+    from sslang.automaton import build_automaton
+    from sslang.compiler import geometry_table
+    from sslang.sampler import sampler_table
+
+    lang = load_language(LANGUAGES[selection])
+    geometry, samplers = geometry_table(lang), sampler_table(lang)
+    for profile in ("native", "ase"):
+        auto = build_automaton(lang, profile)
+        tok = auto.tokenizer
+        seq = tok.tokenize(typical_scene(lang))
+        assert auto.accepts(seq.tokens), f"{profile}: the automaton rejects a scene using every command"
+        assert np.array_equal(auto.slot[auto.trace(seq.tokens)], seq.slots)
+    for name in lang.commands:
+        assert name in geometry, f"{name}: no geometry"
+        assert name in samplers, f"{name}: no sampler"
 
 
 def test_an_unknown_command_never_yields_silent_nothing(base):

@@ -34,10 +34,23 @@ def test_every_command_has_a_sampler(full):
     assert list(sampler_table(full)) == list(full.order)
 
 
-def test_a_command_without_sampler_is_an_error_naming_it():
-    lang = load_language([str(ROOT / "examples" / "stairs" / "stairs.lark")])
-    with pytest.raises(SslangError, match=r"stairs\.lark:\d+: command 'make_stairs' has no sampler"):
+def test_a_command_without_sampler_is_an_error_naming_it(tmp_path):
+    (tmp_path / "stool.lark").write_text(
+        '%extend command: make_stool\nmake_stool: "make_stool" arg{"id", ident{"8000"}} arg{"height", length}\n'
+    )
+    (tmp_path / "stool.py").write_text("GEOMETRY = {'make_stool': None}\n")  # geometry, but no SAMPLER
+    lang = load_language([str(tmp_path / "stool.lark")])
+    with pytest.raises(SslangError, match=r"stool\.lark:\d+: command 'make_stool' has no sampler"):
         sample_scene(lang, 0, 0)
+
+
+def test_the_user_extension_example_samples_its_command():
+    lang = load_language([str(ROOT / "examples" / "stairs" / "stairs.lark")])
+    scenes = [sample_scene(lang, 1, k) for k in range(20)]
+    flights = [e for s in scenes for e in s.of("make_stairs")]
+    assert flights, "the stairs sampler never placed a flight in 20 scenes"
+    for s in scenes:
+        assert lang.read(s.write()) == s
 
 
 def test_same_seed_same_scene_and_other_seeds_differ(base, full):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from sslang.geometry import Part, box, yaw_matrix
+from sslang.sampler import Sampler
 
 
 def stairs(e, ctx) -> list[Part]:
@@ -21,3 +22,50 @@ def stairs(e, ctx) -> list[Part]:
 
 
 GEOMETRY = {"make_stairs": stairs}
+
+
+# -- sampler: one flight along a free stretch of a large room, for synthetic data ----------
+
+
+def place_stairs(draft) -> None:
+    """Reserve a footprint for one flight in the first room that has room for it."""
+    from shapely.geometry import box as rect
+
+    plan, rng = draft.plan, draft.rng
+    run, width = 3.0, 1.0
+    for k in rng.permutation(len(plan.rooms)):
+        room = plan.rooms[k]
+        x0, y0, x1, y1 = room.polygon.buffer(-0.3).bounds
+        if x1 - x0 < run or y1 - y0 < width:
+            continue
+        for _try in range(20):
+            x = float(rng.uniform(x0, x1 - run))
+            y = float(rng.uniform(y0, y1 - width))
+            footprint = rect(x, y, x + run, y + width)
+            if room.polygon.contains(footprint) and plan.fits(int(k), footprint, 0.0, plan.height):
+                plan.occupy(int(k), footprint, 0.0, plan.height)
+                plan.extras["make_stairs"] = {"x": x, "y": y + width / 2, "run": run, "width": width}
+                return
+
+
+def emit_stairs(draft) -> None:
+    """make_stairs: the flight the plan hook placed, climbing to the ceiling along +x."""
+    v = draft.plan.extras.get("make_stairs")
+    if v is None:
+        return
+    r = lambda x: round(float(x), 6) + 0.0  # noqa: E731
+    height = r(draft.plan.height)
+    draft.add(
+        "make_stairs",
+        position_x=r(v["x"]),
+        position_y=r(v["y"]),
+        position_z=0.0,
+        angle_z=0.0,
+        width=r(v["width"]),
+        run=r(v["run"]),
+        rise=height,
+        steps=max(2, min(40, round(height / 0.18))),
+    )
+
+
+SAMPLER = {"make_stairs": Sampler(emit=emit_stairs, plan=place_stairs)}
