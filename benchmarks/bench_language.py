@@ -1,8 +1,9 @@
 """Language core: read + validate throughput against a plain split reader, tokenizer speed, Language build time.
 
-The baseline reader is what Meta's released reader does: split each line on ", "
-and "=", and call float() / int(), building a dict per entity; no validation, no
-positions. sslang's reader builds typed entities, checks every value against its
+Two baselines: a plain reader that only splits each line on ", " and "=" and calls
+float() / int(), building a dict per entity (no validation, no positions), and
+Meta's released reader restated (the same, plus its class lookup, key filtering,
+parameter reordering and parent-wall scan). sslang's reader builds typed entities, checks every value against its
 declared range, resolves every reference and keeps source positions. Both read
 the same in-memory corpus (real ASE files when ../shared is present, else the
 golden files) in the same process; the figure is the ratio of their throughputs.
@@ -10,6 +11,7 @@ golden files) in the same process; the figure is the ratio of their throughputs.
 
 from __future__ import annotations
 
+import gc
 import statistics
 import time
 from pathlib import Path
@@ -54,12 +56,61 @@ def plain_reader(text: str) -> list:
     return out
 
 
+# Meta's released reader, restated: per line rstrip and split, find the entity class by a loop
+# over the four classes, keep known keys with their dtype, reorder the parameters into the
+# class's definition order, and give each door or window its parent wall by a scan.
+_DEFS = {
+    "make_wall": ["id", "a_x", "a_y", "a_z", "b_x", "b_y", "b_z", "height", "thickness"],
+    "make_door": ["id", "wall0_id", "wall1_id", "position_x", "position_y", "position_z", "width", "height"],
+    "make_window": ["id", "wall0_id", "wall1_id", "position_x", "position_y", "position_z", "width", "height"],
+    "make_bbox": ["id", "class", "position_x", "position_y", "position_z", "angle_z", "scale_x", "scale_y", "scale_z"],
+}
+_DTYPES = {
+    c: {k: (str if k == "class" else int if k == "id" or "_id" in k else float) for k in keys}
+    for c, keys in _DEFS.items()
+}
+
+
+def release_reader(text: str) -> list:
+    entities = []
+    for line in text.splitlines(keepends=True):
+        line = line.rstrip()
+        entries = line.split(", ")
+        command = entries[0]
+        for cls in _DEFS:
+            if cls == command:
+                break
+        dtypes = _DTYPES[cls]
+        params = {}
+        for entry in entries[1:]:
+            key, value = entry.split("=")
+            if key in dtypes:
+                params[key] = dtypes[key](value)
+        params = {k: params[k] for k in _DEFS[cls] if k in params}
+        parent = None
+        if cls in ("make_door", "make_window"):
+            for e in entities:
+                if e[1]["id"] == params["wall0_id"]:
+                    parent = e
+        entities.append((cls, params, parent))
+    return entities
+
+
 def _best(fn, repeat: int) -> float:
+    """Fastest of ``repeat`` calls, timed as ``timeit`` does: the cyclic garbage collector is
+    paused while the clock runs and the result is freed after it stops, for every reader
+    alike, so a collection triggered by an earlier run is not charged to the next one."""
     times = []
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
+        gc.collect()
+        gc.disable()
+        try:
+            t = time.perf_counter()
+            result = fn()
+            times.append(time.perf_counter() - t)
+        finally:
+            gc.enable()
+        del result
     return min(times)
 
 
@@ -70,22 +121,24 @@ def run(quick: bool = False) -> list[dict]:
     size = sum(len(t.encode("utf-8")) for t in texts)
     repeat = 2 if quick else 5
     # Interleave the two readers so machine noise hits both alike.
-    plain_t, ours_t = [], []
+    plain_t, release_t, ours_t = [], [], []
     for _ in range(repeat):
         plain_t.append(_best(lambda: [plain_reader(t) for t in texts], 1))
+        release_t.append(_best(lambda: [release_reader(t) for t in texts], 1))
         ours_t.append(_best(lambda: [lang.read(t) for t in texts], 1))
-    plain_s, ours_s = min(plain_t), min(ours_t)
+    plain_s, release_s, ours_s = min(plain_t), min(release_t), min(ours_t)
     mb = size / 1e6
-    rows.append(
-        {
-            "benchmark": f"read+validate ({source}, {mb:.1f} MB)",
-            "metric": "throughput",
-            "value": mb / ours_s,
-            "unit": "MB/s",
-            "baseline": f"plain split reader {mb / plain_s:.1f} MB/s",
-            "ratio": plain_s / ours_s,
-        }
-    )
+    for name, secs in (("plain split reader", plain_s), ("the release's reader", release_s)):
+        rows.append(
+            {
+                "benchmark": f"read+validate ({source}, {mb:.1f} MB)",
+                "metric": "throughput",
+                "value": mb / ours_s,
+                "unit": "MB/s",
+                "baseline": f"{name} {mb / secs:.1f} MB/s",
+                "ratio": secs / ours_s,
+            }
+        )
     scenes = [lang.read(t) for t in texts[: max(1, len(texts) // (8 if quick else 2))]]
     for profile in ("native", "ase"):
         tok = lang.tokenizer(profile)
