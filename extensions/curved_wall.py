@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from sslang.geometry import Part, prism
-from sslang.sampler import Sampler
+from sslang.sampler import Sampler, rounded
 
 #: Samples along the centreline.
 SAMPLES = 48
@@ -103,7 +103,6 @@ def curve_walls(draft) -> None:
 
 def emit_curved_walls(draft) -> None:
     """make_curved_wall: the walls the plan hook curved, at the scene's wall height."""
-    r = lambda x: round(float(x), 6) + 0.0  # noqa: E731
     for k, w in enumerate(draft.plan.walls):
         if w.kind != "curved" or w.controls is None:
             continue
@@ -111,17 +110,17 @@ def emit_curved_walls(draft) -> None:
         draft.add(
             "make_curved_wall",
             k,
-            a_x=r(w.a[0]),
-            a_y=r(w.a[1]),
+            a_x=rounded(w.a[0]),
+            a_y=rounded(w.a[1]),
             a_z=0.0,
-            b_x=r(w.b[0]),
-            b_y=r(w.b[1]),
+            b_x=rounded(w.b[0]),
+            b_y=rounded(w.b[1]),
             b_z=0.0,
-            c1_x=r(c1x),
-            c1_y=r(c1y),
-            c2_x=r(c2x),
-            c2_y=r(c2y),
-            height=r(draft.plan.height),
+            c1_x=rounded(c1x),
+            c1_y=rounded(c1y),
+            c2_x=rounded(c2x),
+            c2_y=rounded(c2y),
+            height=rounded(draft.plan.height),
             thickness=0.0,
         )
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sslang.geometry import Part, box, cylinder
-from sslang.sampler import Sampler
+from sslang.sampler import Sampler, rounded
 
 
 def pillar(e, ctx) -> Part:
@@ -52,16 +52,15 @@ def place_pillars(draft) -> None:
 
 def emit_pillars(draft) -> None:
     """make_pillar: the columns the plan hook placed, floor to ceiling."""
-    r = lambda x: round(float(x), 6) + 0.0  # noqa: E731
     for v in draft.plan.extras.get("make_pillar", []):
         draft.add(
             "make_pillar",
             shape=v["shape"],
-            position_x=r(v["position_x"]),
-            position_y=r(v["position_y"]),
+            position_x=rounded(v["position_x"]),
+            position_y=rounded(v["position_y"]),
             position_z=0.0,
-            width=r(v["width"]),
-            height=r(draft.plan.height),
+            width=rounded(v["width"]),
+            height=rounded(draft.plan.height),
         )
 
 

@@ -6,6 +6,7 @@ The parts of a box stand in for the box itself: they are unioned into its node.
 from __future__ import annotations
 
 from sslang.geometry import Part, box, cylinder, euler_matrix
+from sslang.sampler import rounded
 
 
 def prim(e, ctx) -> Part | None:
@@ -95,20 +96,16 @@ def emit_prims(draft) -> None:
                 bbox_id=draft.id_of("make_bbox", k),
                 prim_num=n,
                 **{"class": shape},
-                center_x=_r(it.center[0] + lx * c - ly * s),
-                center_y=_r(it.center[1] + lx * s + ly * c),
-                center_z=_r(bottom + lz),
+                center_x=rounded(it.center[0] + lx * c - ly * s),
+                center_y=rounded(it.center[1] + lx * s + ly * c),
+                center_z=rounded(bottom + lz),
                 angle_x=0.0,
                 angle_y=0.0,
                 angle_z=yaw,
-                scale_x=_r(sx),
-                scale_y=_r(sy),
-                scale_z=_r(sz),
+                scale_x=rounded(sx),
+                scale_y=rounded(sy),
+                scale_z=rounded(sz),
             )
-
-
-def _r(x: float) -> float:
-    return round(float(x), 6) + 0.0
 
 
 SAMPLER = {"make_prim": emit_prims}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sslang.geometry import Part, box
-from sslang.sampler import Sampler
+from sslang.sampler import Sampler, rounded
 
 
 def wall_prim(e, ctx) -> Part:
@@ -66,18 +66,17 @@ def _add(plan, k, w, n, s, size, depth, z0, z1) -> None:
 
 def emit_wall_prims(draft) -> None:
     """make_wall_prim: the pilasters and beams the plan hook placed, naming their walls."""
-    r = lambda x: round(float(x), 6) + 0.0  # noqa: E731
     for v in draft.plan.extras.get("make_wall_prim", []):
         (px, py, pz), (sx, sy, sz) = v["pos"], v["size"]
         draft.add(
             "make_wall_prim",
             wall_id=draft.id_of("make_wall", v["wall"]),
-            pos_x=r(px),
-            pos_y=r(py),
-            pos_z=r(pz),
-            size_x=r(sx),
-            size_y=r(sy),
-            size_z=r(sz),
+            pos_x=rounded(px),
+            pos_y=rounded(py),
+            pos_z=rounded(pz),
+            size_x=rounded(sx),
+            size_y=rounded(sy),
+            size_z=rounded(sz),
         )
 
 

@@ -12,12 +12,14 @@ import json
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import NoReturn
 
 import click
 
-from .errors import SceneError, SslangError
+from .errors import SceneError, SslangError, suggest
 from .language import Language, available_extensions, load_language, pragma_extensions
-from .scene import Scene
+from .scene import SCENE_SUFFIXES as SCENE_SUFFIXES  # re-exported for the other cli modules
+from .scene import Scene, scene_paths
 
 #: Subcommands that live in their own modules (one feature each), loaded on use.
 #: name -> "module:attribute" of a click.Command.
@@ -27,8 +29,6 @@ LAZY_COMMANDS = {
     "eval": "sslang.cli_eval:eval_command",
     "synth": "sslang.cli_synth:synth_command",
 }
-
-SCENE_SUFFIXES = (".ssl", ".txt")
 
 
 class _Group(click.Group):
@@ -54,8 +54,6 @@ class _Group(click.Group):
         try:
             return super().resolve_command(ctx, args)
         except click.UsageError:
-            from .errors import suggest
-
             hint = suggest(args[0], self.list_commands(ctx)) if args else ""
             raise click.UsageError(f"no such command '{args[0]}'" + (f"; {hint}" if hint else "")) from None
 
@@ -77,10 +75,9 @@ def language_of(exts: Sequence[str]) -> Language:
         return load_language(exts)
     except SslangError as e:
         fail(str(e))
-        raise  # unreachable
 
 
-def fail(message: str, code: int = 1) -> None:
+def fail(message: str, code: int = 1) -> NoReturn:
     """Print ``message`` on stderr and exit with ``code``."""
     click.echo(message, err=True)
     sys.exit(code)
@@ -91,7 +88,7 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out.extend(sorted(q for q in p.rglob("*") if q.is_file() and q.suffix in SCENE_SUFFIXES))
+            out.extend(scene_paths(p))
         elif p.exists():
             out.append(p)
         else:
@@ -121,25 +118,28 @@ def _selection(lang: Language) -> tuple[str, ...]:
     return tuple(files.get(e, e) for e in lang.extensions)
 
 
-def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
+def read_path(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
     """Read a scene file (``-`` for stdin) with ``lang`` and the extensions the file names
-    in a ``# ext: ...`` comment, or print its diagnostics and exit 1."""
+    in a ``# ext: ...`` comment; SceneError (bytes that are not UTF-8 included) or OSError."""
+    if str(path) == "-":
+        text = sys.stdin.read()
+        return file_language(lang, text).read(text, "<stdin>", lenient=lenient)
+    data = Path(path).read_bytes()
     try:
-        if str(path) == "-":
-            text, name = sys.stdin.read(), "<stdin>"
-        else:
-            data = Path(path).read_bytes()
-            try:
-                text, name = data.decode("utf-8"), str(path)
-            except UnicodeDecodeError:
-                return lang.read_file(path, lenient=lenient)  # raises the located decoding error
-        where = None if name == "<stdin>" else Path(path)
-        return file_language(lang, text, where).read(text, name, lenient=lenient)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return lang.read_file(path, lenient=lenient)  # raises the located decoding error
+    return file_language(lang, text, Path(path)).read(text, str(path), lenient=lenient)
+
+
+def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
+    """:func:`read_path`, or print the diagnostics and exit 1."""
+    try:
+        return read_path(lang, path, lenient=lenient)
     except SceneError as e:
         fail(str(e))
     except OSError as e:
         fail(f"{path}: {e.strerror or e}")
-    raise AssertionError("unreachable")
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -186,13 +186,7 @@ def check(paths: tuple[str, ...], lenient: bool, quiet: bool, as_json: bool, ext
     n_entities = 0
     for f in files:
         try:
-            data = f.read_bytes()
-            try:
-                text = data.decode("utf-8")
-            except UnicodeDecodeError:
-                scene = lang.read_file(f, lenient=lenient)  # raises the located decoding error
-            else:
-                scene = file_language(lang, text, f).read(text, str(f), lenient=lenient)
+            scene = read_path(lang, f, lenient=lenient)
         except SceneError as e:
             bad += 1
             _report(e.diagnostics, as_json)
@@ -372,8 +366,7 @@ def commands(as_json: bool, exts: tuple[str, ...]) -> None:
     if as_json:
         click.echo(json.dumps({"language": lang.hash, "commands": lang.describe()}, indent=2))
         return
-    for name in lang.commands:
-        decl = lang.commands[name]
+    for name, decl in lang.commands.items():
         origin = f"[{decl.extension}]" if decl.extension else ""
         click.echo(f"{name} {origin}  ({decl.file}:{decl.line})")
         if decl.doc:

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from .cli import SCENE_SUFFIXES, ext_option, fail, language_of, read_or_exit
 from .errors import SceneError, SslangError
 
+if TYPE_CHECKING:
+    from .compiler import CompileOptions
+
 __all__ = ["compile_command", "render_command"]
 
 
-def _options(thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool):
+def _options(
+    thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool
+) -> CompileOptions:
     from .compiler import CompileOptions
 
     try:
@@ -73,10 +81,28 @@ _compile_opts = [
 ]
 
 
-def _with_compile_opts(f):
+def _with_compile_opts(f: Callable[..., None]) -> Callable[..., None]:
+    """Add the compile options to a command, which receives them as one ``options`` argument:
+    a function building their :class:`CompileOptions` (click.BadParameter when they are invalid),
+    called only where the command compiles."""
+
+    @functools.wraps(f)
+    def command(
+        *args: object,
+        thickness: float,
+        no_leaves: bool,
+        no_panes: bool,
+        bboxes: str,
+        slabs: bool,
+        strict: bool,
+        **kwargs: object,
+    ) -> None:
+        options = functools.partial(_options, thickness, no_leaves, no_panes, bboxes, slabs, strict)
+        return f(*args, options=options, **kwargs)
+
     for opt in reversed(_compile_opts):
-        f = opt(f)
-    return f
+        command = opt(command)
+    return command
 
 
 @click.command("compile")
@@ -95,12 +121,7 @@ def compile_command(
     path: str,
     output: str,
     force: bool,
-    thickness: float,
-    no_leaves: bool,
-    no_panes: bool,
-    bboxes: str,
-    slabs: bool,
-    strict: bool,
+    options: Callable[[], CompileOptions],
     exts: tuple[str, ...],
 ) -> None:
     """Compile a scene into watertight meshes (one named node per entity).
@@ -112,11 +133,11 @@ def compile_command(
       sslang compile examples/extensions.ssl -o ext.glb --ext prim --ext curved_wall \\
           --ext wall_prim --ext door_state --ext pillar
     """
-    from .export import FORMATS, export
+    from .export import FORMATS, export, file_kind
 
     out = Path(output)
     _guard_output(path, out, force)
-    kind = {"stp": "step", "gltf": "glb"}.get(out.suffix.lower().lstrip("."), out.suffix.lower().lstrip("."))
+    kind = file_kind(out)
     if kind not in FORMATS:
         raise click.BadParameter(
             f"unknown output type '{out.suffix}' (use {', '.join('.' + k for k in FORMATS)})", param_hint="-o"
@@ -125,7 +146,7 @@ def compile_command(
     scene = read_or_exit(lang, path)
     for w in scene.warnings:
         click.echo(str(w), err=True)
-    model = _compile(scene, _options(thickness, no_leaves, no_panes, bboxes, slabs, strict))
+    model = _compile(scene, options())
     try:
         export(model, out, kind)
     except ModuleNotFoundError as e:
@@ -164,12 +185,7 @@ def render_command(
     compare: str | None,
     title: str | None,
     force: bool,
-    thickness: float,
-    no_leaves: bool,
-    no_panes: bool,
-    bboxes: str,
-    slabs: bool,
-    strict: bool,
+    options: Callable[[], CompileOptions],
     exts: tuple[str, ...],
 ) -> None:
     """Draw a scene: a floor plan (default) or a 3D view; a scene folder (ASE's, or one
@@ -203,7 +219,7 @@ def render_command(
         if view == "3d":
             if compare:
                 raise click.UsageError("--compare draws floor plans only (use --view plan)")
-            model = _compile(scene, _options(thickness, no_leaves, no_panes, bboxes, slabs, strict))
+            model = _compile(scene, options())
             render.render_3d(model, out, title=title)
         else:
             other = read_or_exit(lang, compare) if compare else None

@@ -78,9 +78,7 @@ def eval_command(
 
     try:
         ev = evaluate_paths(pred, gt, lang, lenient=lenient, unannotated=unannotated, on_scene=keep)  # type: ignore[arg-type]
-    except SceneError as e:
-        fail(str(e))
-    except FileNotFoundError as e:
+    except (SceneError, FileNotFoundError) as e:
         fail(str(e))
     for w in ev.warnings[:_MAX_WARNINGS]:
         click.echo(f"warning: {w}", err=True)

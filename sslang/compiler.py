@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import Diagnostic, SceneError, SslangError
-from .geometry import SNAP, GeometryFn, Part
+from .geometry import SNAP, GeometryFn, Part, as_parts
 
 if TYPE_CHECKING:
     import trimesh
@@ -50,10 +50,14 @@ __all__ = [
     "CompiledScene",
     "Context",
     "Node",
+    "WallFrame",
     "check_watertight",
     "compile_scene",
     "geometry_table",
+    "is_wall_like",
+    "loop_polygon",
     "node_name",
+    "wall_loops",
 ]
 
 
@@ -254,8 +258,8 @@ class Context:
             like: dict[str, bool] = {}  # by command
             for e in self.scene:
                 if e.command not in like:
-                    like[e.command] = _is_wall_like(e)
-            self._loops = _wall_loops([e for e in self.scene if like[e.command]])
+                    like[e.command] = is_wall_like(e)
+            self._loops = wall_loops([e for e in self.scene if like[e.command]])
         return self._loops
 
     def outward(self, wall: Entity) -> np.ndarray:
@@ -283,7 +287,7 @@ class Context:
             # The first loop a wall appears in: is that loop counter-clockwise, is the wall reversed?
             self._loop_of = {}
             for loop in self.loops():
-                ccw = _signed_area(_loop_polygon(loop)) > 0
+                ccw = _signed_area(loop_polygon(loop)) > 0
                 for w, rev in loop:
                     self._loop_of.setdefault(id(w), (ccw, rev))
         found = self._loop_of.get(id(wall))
@@ -301,7 +305,16 @@ class Context:
 _WALL_KEYS = ("a_x", "a_y", "b_x", "b_y", "height")
 
 
-def _is_wall_like(e: Entity) -> bool:
+def is_wall_like(e: Entity) -> bool:
+    """Whether ``e`` is a wall: its command has a floor line a→b and a height (``make_wall``,
+    ``make_curved_wall``).
+
+    >>> from sslang import load_language
+    >>> s = load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=1.0, b_y=0.0, "
+    ...                          "b_z=0.0, height=2.0, thickness=0.0")
+    >>> is_wall_like(s[0])
+    True
+    """
     return all(e.decl.param(k) is not None for k in _WALL_KEYS)
 
 
@@ -312,8 +325,19 @@ def _key(x: object, y: object) -> tuple[float, float]:
     return (round(x * 1000) / 1000, round(y * 1000) / 1000)
 
 
-def _wall_loops(walls: Sequence[Entity]) -> list[list[tuple[Entity, bool]]]:
-    # Components of the endpoint graph in which every corner joins exactly two walls.
+def wall_loops(walls: Sequence[Entity]) -> list[list[tuple[Entity, bool]]]:
+    """Closed loops of ``walls`` (entities with a_x, a_y, b_x, b_y): each a list of (wall, reversed)
+    in order around the loop.
+
+    A loop is a component of the endpoint graph (ends merged within 1 mm) in which every corner
+    joins exactly two walls, with at least three walls; zero-length walls join none.
+
+    >>> from sslang import load_language
+    >>> rows = ["make_wall, id={}, a_x={}, a_y={}, a_z=0.0, b_x={}, b_y={}, b_z=0.0, height=2.0, thickness=0.0"
+    ...         .format(i, *ab) for i, ab in enumerate([(0, 0, 4, 0), (4, 0, 4, 3), (0, 3, 4, 3), (0, 3, 0, 0)])]
+    >>> [(w.id, rev) for w, rev in wall_loops(list(load_language().read("\\n".join(rows))))[0]]
+    [(0, False), (1, False), (2, True), (3, False)]
+    """
     key = {id(w): {k: _key(w[f"{k}_x"], w[f"{k}_y"]) for k in ("a", "b")} for w in walls}
     ends: dict[tuple[float, float], list[tuple[Entity, str]]] = {}
     for w in walls:
@@ -350,7 +374,8 @@ def _wall_loops(walls: Sequence[Entity]) -> list[list[tuple[Entity, bool]]]:
     return loops
 
 
-def _loop_polygon(loop: Sequence[tuple[Entity, bool]]) -> list[tuple[float, float]]:
+def loop_polygon(loop: Sequence[tuple[Entity, bool]]) -> list[tuple[float, float]]:
+    """The corners of a :func:`wall_loops` loop, in its order (each wall's start as walked)."""
     return [(float(w["b_x"]), float(w["b_y"])) if rev else (float(w["a_x"]), float(w["a_y"])) for w, rev in loop]
 
 
@@ -397,9 +422,12 @@ class CompiledScene:
     warnings: tuple[Diagnostic, ...]
     parts: tuple[tuple[int, Part], ...]  # (entity index, part) as the geometry functions gave them
     _labels: dict[int, str] = field(default_factory=dict)
-    #: the nodes' manifold3d solids, with their runs' original ids → entity index (for the union)
-    _solids: dict[str, Manifold] = field(default_factory=dict, repr=False)
-    _origin: dict[int, int] = field(default_factory=dict, repr=False)
+    #: each node's manifold3d solid (slabs have none), for unions of the scene
+    #: (:func:`~sslang.export.union_mesh`, :func:`~sslang.simulate.simulation_mesh`)
+    manifolds: dict[str, Manifold] = field(default_factory=dict, repr=False)
+    #: manifold3d original id of every primitive → the index of the entity it came from
+    #: (the ``origin_of`` of :func:`mesh_arrays`)
+    entity_of_original: dict[int, int] = field(default_factory=dict, repr=False)
 
     def label(self, index: int) -> str:
         """The label of entity ``index`` (its node name, or the name it would have)."""
@@ -481,10 +509,7 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         fn = table[e.command]
         if fn is None:
             continue
-        got = fn(e, ctx)
-        if got is None:
-            continue
-        for p in [got] if isinstance(got, Part) else list(got):
+        for p in as_parts(fn(e, ctx)):
             why = p.problem()
             if why:
                 what = {"cut": "opening", "into": "part"}.get(p.role, "solid")
@@ -652,7 +677,7 @@ def _slabs(ctx: Context, nodes: dict[str, Node], entities: Sequence[Entity]) -> 
     index = {id(e): i for i, e in enumerate(entities)}
     t = ctx.options.slab_thickness
     for k, loop in enumerate(ctx.loops()):
-        poly = _loop_polygon(loop)
+        poly = loop_polygon(loop)
         if _signed_area(poly) < 0:
             poly = poly[::-1]
         walls = [w for w, _ in loop]

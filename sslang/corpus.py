@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,14 +20,15 @@ import numpy as np
 
 from .errors import SceneError, SslangError, TokenizeError
 from .language import Language, load_language
+from .scene import scene_paths
 
 __all__ = ["CorpusSummary", "build_corpus", "load_corpus"]
-
-SCENE_SUFFIXES = (".ssl", ".txt")
 
 
 @dataclass(frozen=True)
 class CorpusSummary:
+    """What :func:`build_corpus` wrote: scene and token counts, the scenes left out, the file."""
+
     scenes: int
     tokens: int
     skipped: tuple[str, ...]
@@ -51,11 +53,6 @@ def _tokenize_chunk(args: tuple) -> list[tuple[str, object]]:
         except OSError as e:
             out.append((p, f"{p}: {e.strerror or e}"))
     return out
-
-
-def scene_paths(folder: Path) -> list[Path]:
-    """Scene files under a folder (``*.ssl``, ``*.txt``), sorted for a reproducible corpus."""
-    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix in SCENE_SUFFIXES)
 
 
 def build_corpus(
@@ -103,15 +100,8 @@ def build_corpus(
 
         bar = tqdm(total=len(paths), unit="scene", desc="tokenize", dynamic_ncols=True)
     try:
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for part in pool.map(_tokenize_chunk, jobs):
-                    results.update(part)
-                    if bar is not None:
-                        bar.update(len(part))
-        else:
-            for job in jobs:
-                part = _tokenize_chunk(job)
+        with ProcessPoolExecutor(max_workers=workers) if workers > 1 else nullcontext() as pool:
+            for part in (map if pool is None else pool.map)(_tokenize_chunk, jobs):
                 results.update(part)
                 if bar is not None:
                     bar.update(len(part))
@@ -124,7 +114,7 @@ def build_corpus(
             "\n".join(errors) + f"\n{len(errors)} of {len(paths)} scenes are invalid; nothing written "
             "(--skip-invalid writes the rest)"
         )
-    good = [(p, v) for p, v in ((str(p), results[str(p)]) for p in paths) if not isinstance(v, str)]
+    good = [(str(p), results[str(p)]) for p in paths if not isinstance(results[str(p)], str)]
     tokens = [v[0] for _, v in good]  # type: ignore[index]
     offsets = np.zeros(len(good) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(t) for t in tokens])

@@ -22,9 +22,11 @@ that a bad declaration is reported where it was written.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 from lark import Token, Tree
 from lark.exceptions import GrammarError, LarkError, UnexpectedInput
@@ -111,7 +113,7 @@ class CommandDecl:
             for a in p.aliases:
                 idx[a] = i
 
-    @property
+    @cached_property
     def keys(self) -> tuple[str, ...]:
         """Canonical keys in order."""
         return tuple(p.key for p in self.params)
@@ -125,7 +127,7 @@ class CommandDecl:
         """Position of a key (or alias) in canonical order; KeyError when unknown."""
         return self._index[key]
 
-    @property
+    @cached_property
     def ident(self) -> Param | None:
         """The entity's own id parameter, if the command has one."""
         return next((p for p in self.params if p.is_ident), None)
@@ -161,8 +163,8 @@ class _Reader:
 
     # -- messages -------------------------------------------------------
     def error(self, frag: Fragment, line: int, message: str, needle: str = "", hint: str = "") -> None:
-        lines = frag.text.splitlines()
-        src = lines[line - 1] if 0 < line <= len(lines) else ""
+        """An error at ``line`` of ``frag``, at the column of ``needle`` in it (else column 1)."""
+        src = _source_line(frag, line)
         col = src.find(needle) + 1 if needle and needle in src else 1
         self.errors.append(Diagnostic(frag.name, line, col, message, src, hint=hint))
 
@@ -174,10 +176,10 @@ class _Reader:
             except (GrammarError, UnexpectedInput, LarkError) as e:
                 line = getattr(e, "line", 1) or 1
                 msg = str(e).splitlines()[0]
-                lines = frag.text.splitlines()
-                src = lines[line - 1] if 0 < line <= len(lines) else ""
                 col = getattr(e, "column", 1) or 1
-                self.errors.append(Diagnostic(frag.name, line, col, f"invalid grammar: {msg}", src))
+                self.errors.append(
+                    Diagnostic(frag.name, line, col, f"invalid grammar: {msg}", _source_line(frag, line))
+                )
                 continue
             for stmt in tree.children:
                 self._statement(frag, stmt)
@@ -300,7 +302,7 @@ class _Reader:
             )
             return None
         params: list[Param] = []
-        keys: dict[str, int] = {}
+        keys: set[str] = set()
         ok = True
         for item in items[1:]:
             p = self._param(d, item)
@@ -311,7 +313,7 @@ class _Reader:
                 if k in keys:
                     self.error(d.fragment, d.line, f"duplicate parameter '{k}' in {d.name}", f'"{k}"')
                     ok = False
-                keys[k] = 1
+                keys.add(k)
             params.append(p)
         idents = [p for p in params if p.is_ident]
         if len(idents) > 1:
@@ -505,9 +507,13 @@ class _Reader:
             return None
 
 
-def _renamed(t: ValueType, name: str) -> ValueType:
-    import dataclasses
+def _source_line(frag: Fragment, line: int) -> str:
+    """Line ``line`` (1-based) of a fragment's text, or "" when there is no such line."""
+    lines = frag.text.splitlines()
+    return lines[line - 1] if 0 < line <= len(lines) else ""
 
+
+def _renamed(t: ValueType, name: str) -> ValueType:
     return dataclasses.replace(t, name=name)
 
 
@@ -563,13 +569,17 @@ def read_declarations(fragments: Sequence[Fragment]) -> tuple[list[CommandDecl],
     """Read the commands and types that ``fragments`` declare, in order.
 
     Raises :class:`DeclarationError` naming the file and line of every problem.
+
+    >>> from sslang.language import _base_fragments
+    >>> commands, types = read_declarations(_base_fragments())
+    >>> [c.name for c in commands], types["coord_x"].unit
+    (['make_wall', 'make_door', 'make_window', 'make_bbox'], 'm')
     """
     r = _Reader(fragments)
     r.collect()
-    commands = r.commands() if not r.errors else []
-    if r.errors:
-        raise DeclarationError(r.errors)
-    _check_refs(r, commands)
+    commands = [] if r.errors else r.commands()
+    if not r.errors:
+        _check_refs(r, commands)
     if r.errors:
         raise DeclarationError(r.errors)
     return commands, r.types

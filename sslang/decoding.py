@@ -210,7 +210,8 @@ def _collect(
     tok = automaton.tokenizer
     out_t, out_s, out_lp, out_e, scenes = [], [], [], [], []
     for row, srow, lrow in zip(tokens, slots, logprobs, strict=True):
-        end = int(np.flatnonzero(row == tok.stop)[0]) if (row == tok.stop).any() else len(row) - 1
+        stops = np.flatnonzero(row == tok.stop)
+        end = int(stops[0]) if stops.size else len(row) - 1
         seq, sl, lp = row[: end + 1], srow[: end + 1], lrow[: end + 1]
         # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
         starts = np.flatnonzero(sl == tok.part_slot)

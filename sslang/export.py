@@ -29,10 +29,21 @@ if TYPE_CHECKING:
 
     from .compiler import CompiledScene
 
-__all__ = ["FORMATS", "export", "to_trimesh_scene", "union_mesh"]
+__all__ = ["FORMATS", "export", "file_kind", "to_trimesh_scene", "union_mesh"]
 
 #: File types ``export`` writes, and the extra each needs beyond the core.
 FORMATS = {"glb": "", "obj": "", "ply": "", "stl": "", "step": "cad", "ifc": "bim"}
+
+
+def file_kind(path: str | Path, file_type: str | None = None) -> str:
+    """The file type ``export`` writes to ``path``: ``file_type``, else the suffix (``.stp`` is step,
+    ``.gltf`` glb), lower case; not checked against ``FORMATS``.
+
+    >>> file_kind("scene.GLTF"), file_kind("scene.stp"), file_kind("scene.out", "PLY")
+    ('glb', 'step', 'ply')
+    """
+    kind = (file_type or Path(path).suffix.lstrip(".")).lower()
+    return {"stp": "step", "gltf": "glb"}.get(kind, kind)
 
 
 def _json_value(v: object) -> object:
@@ -113,11 +124,11 @@ def union_mesh(model: CompiledScene) -> trimesh.Trimesh:
         raise SslangError(f"{model.source.filename}: the scene has no solids to write")
     from .compiler import check_watertight, mesh_arrays, repair_slivers
 
-    solids = list(model._solids.values())
+    solids = list(model.manifolds.values())
     u = Manifold.batch_boolean(solids, OpType.Add) if len(solids) > 1 else solids[0]
     if u.status() != Error.NoError:
         raise SslangError(f"union of the scene failed ({u.status()})")
-    verts, faces, ent = mesh_arrays(u, model._origin, 0)
+    verts, faces, ent = mesh_arrays(u, model.entity_of_original, 0)
     if check_watertight({"": (verts, faces)}):
         verts, faces, ent, _ = repair_slivers(u, verts, faces, ent)
     color_of = {}
@@ -141,8 +152,7 @@ def export(model: CompiledScene, path: str | Path, file_type: str | None = None)
     from .compiler import check_watertight
 
     path = Path(path)
-    kind = (file_type or path.suffix.lstrip(".")).lower()
-    kind = {"stp": "step", "gltf": "glb"}.get(kind, kind)
+    kind = file_kind(path, file_type)
     if kind not in FORMATS:
         raise SslangError(f"{path}: unknown output type '{kind}' (use one of: {', '.join(FORMATS)})")
     if kind == "step":

@@ -32,6 +32,8 @@ from shapely.geometry import LineString, Polygon, box
 from shapely.geometry.polygon import orient
 from shapely.ops import linemerge, unary_union
 
+from .sampler import rounded
+
 if TYPE_CHECKING:
     from .sampler import Draft
 
@@ -470,17 +472,12 @@ def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
 
 
 def _xy(p: np.ndarray) -> tuple[float, float]:
-    return (_r(p[0]), _r(p[1]))
-
-
-def _r(x: float) -> float:
-    # Micrometres: short lines, and sums such as "on top of the table" touch exactly.
-    return round(float(x), 6) + 0.0
+    return (rounded(p[0]), rounded(p[1]))
 
 
 def emit_walls(draft: Draft) -> None:
     """``make_wall``: every straight wall of the plan, room by room."""
-    H = _r(draft.plan.height)
+    H = rounded(draft.plan.height)
     for k, w in enumerate(draft.plan.walls):
         if w.kind != "straight":
             continue
@@ -498,9 +495,9 @@ def opening_values(draft: Draft, o: Opening) -> dict[str, object]:
         "wall1_id": none if w1 is None else draft.id_of("make_wall", w1),
         "position_x": x,
         "position_y": y,
-        "position_z": _r(o.bottom + o.height / 2),
-        "width": _r(o.width),
-        "height": _r(o.height),
+        "position_z": rounded(o.bottom + o.height / 2),
+        "width": rounded(o.width),
+        "height": rounded(o.height),
     }
 
 
@@ -528,13 +525,13 @@ def emit_bboxes(draft: Draft) -> None:
             "make_bbox",
             k,
             **{"class": it.cls},
-            position_x=_r(it.center[0]),
-            position_y=_r(it.center[1]),
-            position_z=_r(it.center[2]),
+            position_x=rounded(it.center[0]),
+            position_y=rounded(it.center[1]),
+            position_z=rounded(it.center[2]),
             angle_z=yaw,
-            scale_x=_r(it.size[0]),
-            scale_y=_r(it.size[1]),
-            scale_z=_r(it.size[2]),
+            scale_x=rounded(it.size[0]),
+            scale_y=rounded(it.size[1]),
+            scale_z=rounded(it.size[2]),
         )
 
 

@@ -41,6 +41,7 @@ __all__ = [
     "IDENTITY",
     "GeometryFn",
     "Part",
+    "as_parts",
     "box",
     "cylinder",
     "euler_matrix",
@@ -179,6 +180,18 @@ def _replace(
 
 #: A command's geometry: the parts of one entity, given the compile context.
 GeometryFn = Callable[["Entity", "Context"], "Part | Sequence[Part] | None"]
+
+
+def as_parts(got: Part | Iterable[Part] | None) -> list[Part]:
+    """What a :data:`GeometryFn` returned (a part, parts or None), as a list.
+
+    >>> p = box((0, 0, 0), (1, 1, 1))
+    >>> as_parts(p) == [p], as_parts([p, p]) == [p, p], as_parts(None)
+    (True, True, [])
+    """
+    if got is None:
+        return []
+    return [got] if isinstance(got, Part) else list(got)
 
 
 #: grid steps per metre

@@ -151,7 +151,7 @@ class Language:
 
     def describe(self) -> list[dict[str, object]]:
         """The commands and their parameters as plain data (``sslang commands --json``)."""
-        return [self.commands[n].as_dict() for n in self.commands]
+        return [c.as_dict() for c in self.commands.values()]
 
     def __repr__(self) -> str:
         ext = ", ".join(self.extensions) or "base"
@@ -205,7 +205,11 @@ def _base_fragments() -> list[Fragment]:
 
 
 def available_extensions() -> dict[str, str]:
-    """Extension names usable with ``--ext``, and where each is declared."""
+    """Extension names usable with ``--ext``, and where each is declared.
+
+    >>> available_extensions()["prim"]
+    'extensions/prim.lark'
+    """
     out = {}
     root = resources.files("sslang.extensions")
     for p in sorted(root.iterdir(), key=lambda p: p.name):
@@ -304,11 +308,8 @@ def load_language(extensions: Iterable[str] = ()) -> Language:
 
 @lru_cache(maxsize=64)
 def _load(extensions: tuple[str, ...]) -> Language:
-    seen: list[str] = []
-    for e in extensions:
-        if e not in seen:
-            seen.append(e)
-    fragments = _base_fragments() + [_extension_fragment(e) for e in seen]
+    # Each extension once, in the order first named.
+    fragments = _base_fragments() + [_extension_fragment(e) for e in dict.fromkeys(extensions)]
     return build_language(fragments, tuple(f.extension for f in fragments if f.extension))
 
 

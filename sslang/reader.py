@@ -22,20 +22,17 @@ from __future__ import annotations
 import re
 from bisect import bisect_left
 from dataclasses import dataclass
-from itertools import pairwise, repeat
+from itertools import chain, pairwise, repeat
 from operator import attrgetter, itemgetter
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 
-from .declarations import CommandDecl
+from .declarations import CommandDecl, Param
 from .errors import Diagnostic, SceneError, suggest
+from .language import Language, extension_commands, load_language
 from .scene import Entity, Scene
-from .values import Enum, Ident, Integer, Label, Real, Ref
-
-if TYPE_CHECKING:
-    from .language import Language
+from .values import WORD_PATTERN, Ident, Integer, Label, Real, Ref
 
 __all__ = ["Reader", "read_scene"]
 
@@ -50,7 +47,7 @@ class _FastLine:
     converters: tuple  # one per parameter: text (or None when absent) -> value
     range_checks: tuple[tuple[int, float, float], ...]  # (index, min, max) of reals and integers
     labels: tuple[tuple[int, frozenset[str]], ...]  # (index, vocabulary) of class labels (unknown: a warning)
-    optional: bool  # whether the command has optional parameters
+    optional: tuple[tuple[int, str], ...]  # (index, key) of optional parameters
     ident: int  # index of the id parameter, or -1
     refs: tuple[tuple[int, str, object], ...]  # (index, target command, none value) of references
 
@@ -85,7 +82,7 @@ def _fast_line(decl: CommandDecl) -> _FastLine:
         tuple(converters),
         ranges,
         labels,
-        any(p.optional for p in decl.params),
+        tuple((i, p.key) for i, p in enumerate(decl.params) if p.optional),
         ident,
         refs,
     )
@@ -144,9 +141,9 @@ class Reader:
                 bucket[0].append(number)
                 bucket[1].append(line)
         # Pass 2, per command: match, convert and range-check whole columns at C speed.
-        self._spill = general  # lines the column pass hands back to the general path
+        # Lines the column pass cannot take are read by the general path into ``general``.
         groups = {
-            name: self._columns(fast[name], numbers, texts, filename, diags, lenient)
+            name: self._columns(fast[name], numbers, texts, filename, diags, lenient, general)
             for name, (numbers, texts) in buckets.items()
             if numbers
         }
@@ -154,30 +151,37 @@ class Reader:
         for e in general:
             groups.setdefault(e.decl.name, []).append(e)
         self._check_scene(entities, groups, filename, diags, lenient)
-        errors = [d for d in diags if d.severity == "error"]
-        if errors:
-            errors.sort(key=_diag_order)
-            raise SceneError(sorted(diags, key=_diag_order))
-        placed = []
-        for number, text_ in comments:
-            placed.append((bisect_left(entities, number, key=_line_of), text_))
+        diags.sort(key=_diag_order)
+        if any(d.severity == "error" for d in diags):
+            raise SceneError(diags)
         return Scene(
             entities,
             self.language,
             final_newline=final_newline,
-            comments=placed,
+            comments=[(bisect_left(entities, number, key=_line_of), text_) for number, text_ in comments],
             filename=filename,
-            warnings=sorted(diags, key=_diag_order),
+            warnings=diags,
         )
 
     def _columns(
-        self, f: _FastLine, numbers: list[int], texts: list[str], filename: str, diags: list[Diagnostic], lenient: bool
+        self,
+        f: _FastLine,
+        numbers: list[int],
+        texts: list[str],
+        filename: str,
+        diags: list[Diagnostic],
+        lenient: bool,
+        spill: list[Entity],
     ) -> list[Entity]:
+        """The entities of one command's lines; lines the fast path does not take are read by
+        the general path, and the entities it makes are appended to ``spill``."""
         # One findall over the command's lines joined: the pattern is anchored to
         # line starts and ends, so as many rows as lines means every line matched.
+        # (findall gives strings, not tuples, for a pattern of fewer than two groups:
+        # such commands take the per-line match.)
         rows = f.lines.findall("\n".join(texts))
         if len(rows) != len(texts) or not rows or not isinstance(rows[0], tuple):
-            rows, numbers, texts = self._match_lines(f, numbers, texts, filename, diags, lenient)
+            rows, numbers, texts = self._match_lines(f, numbers, texts, filename, diags, lenient, spill)
             if not rows:
                 return []
         columns = list(zip(*rows, strict=True))
@@ -193,10 +197,8 @@ class Reader:
                     good_n.append(number)
                     good_t.append(text)
                 except ValueError:
-                    e = self._general(text, number, filename, diags, [], lenient)
-                    if e is not None:
-                        self._spill.append(e)
-            return self._columns(f, good_n, good_t, filename, diags, lenient) if good_n else []
+                    self._to_general(text, number, filename, diags, lenient, spill)
+            return self._columns(f, good_n, good_t, filename, diags, lenient, spill) if good_n else []
         bad: set[int] = set()
         for i, lo, hi in f.range_checks:
             col = values[i]
@@ -208,7 +210,7 @@ class Reader:
         rows = list(zip(*values, strict=True))
         decl = f.decl
         if f.optional:
-            opt = [(j, p.key) for j, p in enumerate(decl.params) if p.optional]
+            opt = f.optional
             explicit = [frozenset(k for j, k in opt if columns[j][r]) for r in range(len(rows))]
             out = list(map(Entity, repeat(decl), rows, numbers, texts, explicit))
         else:
@@ -223,21 +225,35 @@ class Reader:
 
     # -- value and scene checks ---------------------------------------------
     def _match_lines(
-        self, f: _FastLine, numbers: list[int], texts: list[str], filename: str, diags: list[Diagnostic], lenient: bool
+        self,
+        f: _FastLine,
+        numbers: list[int],
+        texts: list[str],
+        filename: str,
+        diags: list[Diagnostic],
+        lenient: bool,
+        spill: list[Entity],
     ) -> tuple[list[tuple], list[int], list[str]]:
-        """Rows of the lines the fast pattern matches; the others go to the general path."""
+        """Rows of the lines the fast pattern matches; the others go to the general path (``spill``)."""
         rows, good_n, good_t = [], [], []
         for number, text in zip(numbers, texts, strict=True):
             m = f.regex.fullmatch(text)
             if m is None:
-                e = self._general(text, number, filename, diags, [], lenient)
-                if e is not None:
-                    self._spill.append(e)
+                self._to_general(text, number, filename, diags, lenient, spill)
             else:
                 rows.append(m.groups())
                 good_n.append(number)
                 good_t.append(text)
         return rows, good_n, good_t
+
+    def _to_general(
+        self, text: str, number: int, filename: str, diags: list[Diagnostic], lenient: bool, spill: list[Entity]
+    ) -> None:
+        """A line of a known command that the fast path hands to the general path."""
+        # Such a line starts with a command word, so it is never a comment-only line.
+        e = self._general(text, number, filename, diags, [], lenient)
+        if e is not None:
+            spill.append(e)
 
     def _check_values(self, e: Entity, filename: str, diags: list[Diagnostic], lenient: bool) -> bool:
         ok = True
@@ -248,33 +264,22 @@ class Reader:
                 diags.append(_diag(filename, line, col, f"{e.decl.name} {p.key}: {problem}", e.source, lenient))
                 ok = False
             elif isinstance(p.type, Label) and v not in p.type.vocabulary:
-                line, col = e.position(p.key)
-                diags.append(
-                    Diagnostic(
-                        filename,
-                        line,
-                        col,
-                        f"{e.decl.name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
-                        e.source,
-                        "warning",
-                        suggest(str(v), p.type.vocabulary),
-                    )
-                )
+                diags.append(_unknown_label(filename, e, p, v))
         return ok or not lenient
 
     def _check_scene(
         self,
         entities: list[Entity],
-        rows: dict[str, list[Entity]],
+        groups: dict[str, list[Entity]],
         filename: str,
         diags: list[Diagnostic],
         lenient: bool,
     ) -> None:
-        """Duplicate ids and dangling references; ``rows`` holds the entities of each command."""
+        """Duplicate ids and dangling references; ``groups`` holds the entities of each command."""
         fast = self._fast
         ids: dict[str, set] = {name: set() for name in fast}
         dropped: set[int] = set()
-        for name, group in rows.items():
+        for name, group in groups.items():
             f = fast[name]
             if f.ident < 0:
                 continue
@@ -300,19 +305,19 @@ class Reader:
                     dropped.add(id(e))
                 else:
                     first[v] = e
-        for name, group in rows.items():
+        for name, group in groups.items():
             for i, target, none in fast[name].refs:
                 col = list(map(itemgetter(i), map(_values_of, group)))
                 if ids[target].issuperset(col):
                     continue
                 key = fast[name].decl.params[i].key
+                have = sorted(ids[target])
+                hint = f"{target} ids here: {_ranges(have)}" if have else f"the scene has no {target}"
+                if none is not None:
+                    hint += f"; {none} means none"
                 for e, v in zip(group, col, strict=True):
                     if v != none and v not in ids[target]:
                         line, c = e.position(key)
-                        have = sorted(ids[target])
-                        hint = f"{target} ids here: {_ranges(have)}" if have else f"the scene has no {target}"
-                        if none is not None:
-                            hint += f"; {none} means none"
                         diags.append(
                             _diag(
                                 filename, line, c, f"{name} {key}={v}: no {target} with id {v}", e.source, lenient, hint
@@ -353,11 +358,9 @@ class Reader:
         name = pieces[0][0].strip()
         decl = self.language.commands.get(name)
         if decl is None:
-            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+            if not _WORD.fullmatch(name):
                 self._syntax(line, number, filename, diags, raw, lenient)
                 return None
-            from .language import extension_commands
-
             ext = extension_commands().get(name)
             if ext is not None:
                 hint = f"{name} is declared by the extension '{ext}': select it with --ext {ext}"
@@ -386,8 +389,6 @@ class Reader:
             key_col = at + len(key_text) - len(key_text.lstrip()) + 1
             value_col = at + len(key_text) + 1 + len(value_text) - len(value_text.lstrip()) + 1
             if key not in decl._index:
-                from .language import extension_commands
-
                 ext = extension_commands().get(f"{name}.{key}")
                 if ext is not None and ext not in self.language.extensions:
                     hint = f"{name} {key}= is declared by the extension '{ext}': select it with --ext {ext}"
@@ -436,24 +437,13 @@ class Reader:
         e = Entity(decl, ordered, number, raw, explicit, comment)
         for p, v in zip(decl.params, ordered, strict=True):
             if isinstance(p.type, Label) and v not in p.type.vocabulary:
-                col = e.position(p.key)[1]
-                diags.append(
-                    Diagnostic(
-                        filename,
-                        number,
-                        col,
-                        f"{name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
-                        raw,
-                        "warning",
-                        suggest(str(v), p.type.vocabulary),
-                    )
-                )
+                diags.append(_unknown_label(filename, e, p, v))
         return e
 
     def _expected_at(self, decl: CommandDecl, last_index: int) -> str:
-        nxt = next((p for p in decl.params[last_index + 1 :]), None)
-        if nxt is None:
+        if last_index + 1 >= len(decl.params):
             return f"{decl.name} takes no more parameters"
+        nxt = decl.params[last_index + 1]
         return f"{decl.name} expects {nxt.key}={nxt.type.placeholder()}"
 
     def _syntax(self, line: str, number: int, filename: str, diags: list[Diagnostic], raw: str, lenient: bool) -> None:
@@ -490,13 +480,28 @@ class Reader:
 
 _line_of = attrgetter("line")
 _values_of = attrgetter("values")
+_WORD = re.compile(WORD_PATTERN)  # a command name
+
+
+def _unknown_label(filename: str, e: Entity, p: Param, v: object) -> Diagnostic:
+    """The warning for a class label outside the declared vocabulary (the entity is kept)."""
+    line, col = e.position(p.key)
+    return Diagnostic(
+        filename,
+        line,
+        col,
+        f"{e.decl.name} {p.key}: '{v}' is not a known {p.type.name}; tokenizers will reject it",
+        e.source,
+        "warning",
+        suggest(str(v), p.type.vocabulary),  # type: ignore[attr-defined]
+    )
 
 
 def _in_file_order(groups: dict[str, list[Entity]], general: list[Entity]) -> list[Entity]:
     """All entities by line. Real files list each command in one block, so usually
     concatenating the blocks already gives file order and no sort is needed."""
     blocks = sorted((g for g in groups.values() if g), key=lambda g: g[0].line)
-    out = [e for g in blocks for e in g] if len(blocks) > 1 else (list(blocks[0]) if blocks else [])
+    out = list(chain.from_iterable(blocks))
     in_order = all(a[-1].line < b[0].line for a, b in pairwise(blocks))
     if general or not in_order:
         out.extend(general)
@@ -532,13 +537,12 @@ def _pretty_expected(language: Language, names) -> str:
 
 
 def _split(line: str) -> list[tuple[str, int]]:
+    """The comma-separated pieces of a line, each with its 0-based start column."""
     out = []
     start = 0
-    for i, c in enumerate(line):
-        if c == ",":
-            out.append((line[start:i], start))
-            start = i + 1
-    out.append((line[start:], start))
+    for piece in line.split(","):
+        out.append((piece, start))
+        start += len(piece) + 1
     return out
 
 
@@ -571,11 +575,5 @@ def read_scene(
     (0, ['<string>:1:31: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
     """
     if language is None:
-        from .language import load_language
-
         language = load_language()
     return language.read(text, filename, lenient=lenient)
-
-
-# The names this module checks by kind; imported here so the checks stay in one place.
-_ = (Enum, Ident)

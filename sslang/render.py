@@ -27,6 +27,7 @@ import numpy as np
 
 from .ase import load_points
 from .errors import SslangError
+from .geometry import Part, as_parts
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -87,7 +88,7 @@ def plot_plan(
     floor = min((min(float(w["a_z"]), float(w["b_z"])) for w in walls), default=-math.inf)
     for e in scene:
         fn = table[e.command]
-        parts = list(_as_list(fn(e, ctx))) if fn is not None else []
+        parts = as_parts(fn(e, ctx)) if fn is not None else []
         parts = [p for p in parts if not p.problem()]
         if e.command in ("make_door", "make_window"):
             for p in parts:
@@ -193,24 +194,16 @@ def plot_plan(
     ax.autoscale_view()
 
 
-def _bottom(p: object) -> float:
-    r = np.abs(np.asarray(p.rotation))  # type: ignore[attr-defined]
-    half = r @ (np.asarray(p.size) / 2)  # type: ignore[attr-defined]
-    return float(p.center[2] - half[2]) if p.shape != "prism" else float(p.center[2])  # type: ignore[attr-defined]
+def _bottom(p: Part) -> float:
+    r = np.abs(np.asarray(p.rotation))
+    half = r @ (np.asarray(p.size) / 2)
+    return float(p.center[2] - half[2]) if p.shape != "prism" else float(p.center[2])
 
 
 def _rgb_any(c: object) -> tuple[float, float, float]:
     from matplotlib.colors import to_rgb
 
     return to_rgb(c)  # type: ignore[arg-type]
-
-
-def _as_list(got: object) -> list:
-    if got is None:
-        return []
-    from .geometry import Part
-
-    return [got] if isinstance(got, Part) else list(got)  # type: ignore[arg-type]
 
 
 def _scale_bar(ax: Axes) -> None:

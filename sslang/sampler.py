@@ -45,7 +45,7 @@ if TYPE_CHECKING:
     from .floorplan import Plan, PlanOptions
     from .language import Language
 
-__all__ = ["Draft", "SampleOptions", "Sampler", "sample_scene", "sampler_table", "scene_rng"]
+__all__ = ["Draft", "SampleOptions", "Sampler", "rounded", "sample_scene", "sampler_table", "scene_rng"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,17 @@ class Draft:
 
     def emitted(self, command: str) -> list[Entity]:
         return [e for e in self.entities if e.command == command]
+
+
+def rounded(x: float) -> float:
+    """A sampled value as emitters write it: rounded to micrometres, ``-0.0`` made ``0.0``.
+
+    Short lines, and sums such as "on top of the table" touch exactly.
+
+    >>> rounded(1.23456789), rounded(-1e-9)
+    (1.234568, 0.0)
+    """
+    return round(float(x), 6) + 0.0
 
 
 def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:

@@ -9,13 +9,30 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from .declarations import CommandDecl
     from .language import Language
 
-__all__ = ["Entity", "Scene"]
+__all__ = ["SCENE_SUFFIXES", "Entity", "Scene", "scene_paths"]
+
+#: The suffixes of scene files, when a folder of them is read.
+SCENE_SUFFIXES = (".ssl", ".txt")
+
+
+def scene_paths(folder: Path) -> list[Path]:
+    """Scene files under a folder (``*.ssl``, ``*.txt``), sorted for a reproducible order.
+
+    >>> import tempfile
+    >>> d = Path(tempfile.mkdtemp())
+    >>> for name in ("b.ssl", "a.txt", "c.obj"):
+    ...     _ = (d / name).write_text("")
+    >>> [p.name for p in scene_paths(d)]
+    ['a.txt', 'b.ssl']
+    """
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix in SCENE_SUFFIXES)
 
 
 class Entity:
@@ -202,11 +219,25 @@ class Scene:
     __hash__ = None  # type: ignore[assignment]
 
     def of(self, command: str) -> list[Entity]:
-        """The entities of one command, in file order."""
+        """The entities of one command, in file order.
+
+        >>> from sslang import load_language
+        >>> scene = load_language().read("make_wall, id=7, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
+        ...                              "b_z=0.0, height=2.5, thickness=0.0")
+        >>> [e.id for e in scene.of("make_wall")], scene.of("make_door")
+        ([7], [])
+        """
         return [e for e in self.entities if e.decl.name == command]
 
     def find(self, command: str, id: int) -> Entity | None:
-        """The entity of ``command`` with that id, or None."""
+        """The entity of ``command`` with that id, or None.
+
+        >>> from sslang import load_language
+        >>> scene = load_language().read("make_wall, id=7, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
+        ...                              "b_z=0.0, height=2.5, thickness=0.0")
+        >>> scene.find("make_wall", 7)["b_x"], scene.find("make_wall", 8)
+        (4.0, None)
+        """
         return next((e for e in self.entities if e.decl.name == command and e.id == id), None)
 
     def replace(self, entities: Sequence[Entity]) -> Scene:

@@ -117,8 +117,8 @@ def simulation_mesh(scene: Scene, options: SimOptions | None = None) -> Simulati
             window_panes=False,
         ),
     )
-    solids = list(model._solids.values())
-    origin = dict(model._origin)
+    solids = list(model.manifolds.values())
+    origin = dict(model.entity_of_original)
     for name, node in model.nodes.items():
         if name.startswith(("floor_", "ceiling_")):
             m = Manifold(Mesh(vert_properties=node.vertices.astype(np.float32), tri_verts=node.faces.astype(np.uint32)))

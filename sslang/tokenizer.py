@@ -138,6 +138,7 @@ class Tokenizer:
         return 2 + len(self.fields[command])
 
     def check_length(self, n: int, what: str) -> None:
+        """TokenizeError when ``n`` tokens (of ``what``, for the message) exceed ``max_length``."""
         if n > self.max_length:
             raise TokenizeError(f"{what} needs {n} tokens; the {self.profile} profile's limit is {self.max_length}")
 
@@ -372,14 +373,12 @@ class NativeTokenizer(Tokenizer):
         return Scene(entities, self.language, filename="<tokens>")
 
     def decode_value(self, f: Field, token: int) -> object:
-        if f.kind == "ref":
-            if token == self.NONE and f.none_token is not None:
-                return None
-            if not f.first_token <= token < f.first_token + f.size:
-                raise TokenizeError(f"{f.describe()}; got {token}")
-            return token - f.first_token
+        if f.kind == "ref" and token == self.NONE and f.none_token is not None:
+            return None
         if not f.first_token <= token < f.first_token + f.size:
             raise TokenizeError(f"{f.describe()}; got {token}")
+        if f.kind == "ref":
+            return token - f.first_token
         return self._decode(f, token, 0, {}, {})
 
     def _decode(self, f: Field, v: int, pos: int, axis: dict[str, float], ids: dict[str, list[int]]) -> object:
@@ -593,15 +592,13 @@ class AseTokenizer(Tokenizer):
             lo, hi = self._range(t)
             if t.axis:
                 shifted = np.float32(v) + neg["xyz".index(t.axis)]
-                if e.decl.name == "make_wall":
-                    # Walls keep float32 tensors through normalization in the release.
-                    q = (shifted - np.float32(lo)) / np.float32(hi - lo) * np.float32(self.num_bins)
-                    x = float(shifted)
-                else:
-                    x = float(shifted)
-                    q = (x - lo) / (hi - lo) * self.num_bins
+                x = float(shifted)
             else:
                 x = float(v)  # type: ignore[arg-type]
+            if t.axis and e.decl.name == "make_wall":
+                # Walls keep float32 tensors through normalization in the release.
+                q = (shifted - np.float32(lo)) / np.float32(hi - lo) * np.float32(self.num_bins)
+            else:
                 q = (x - lo) / (hi - lo) * self.num_bins
             b = int(q)
             if x < lo or b >= self.num_bins:

@@ -28,8 +28,10 @@ import numpy as np
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import nearest_points, unary_union
 
+from .compiler import is_wall_like, loop_polygon, wall_loops
+
 if TYPE_CHECKING:
-    from .scene import Entity, Scene
+    from .scene import Scene
 
 __all__ = ["Trajectory", "WalkOptions", "rooms_of", "walkthrough"]
 
@@ -71,21 +73,14 @@ class WalkOptions:
     tall: float = 1.3  # m: objects taller than this are walked around
 
 
-def _is_wall(e: Entity) -> bool:
-    return all(e.decl.param(k) is not None for k in ("a_x", "a_y", "b_x", "b_y", "height"))
-
-
 def rooms_of(scene: Scene) -> list[tuple[Polygon, set[int]]]:
     """The rooms of a scene, (floor polygon, ids of their make_wall walls), from closed wall loops.
 
     Walls of other commands (curved walls) close loops by their chord.
     """
-    from .compiler import _wall_loops
-
     out = []
-    for loop in _wall_loops([e for e in scene if _is_wall(e)]):
-        pts = [(float(w["b_x"]), float(w["b_y"])) if rev else (float(w["a_x"]), float(w["a_y"])) for w, rev in loop]
-        poly = Polygon(pts)
+    for loop in wall_loops([e for e in scene if is_wall_like(e)]):
+        poly = Polygon(loop_polygon(loop))
         if not poly.is_valid:
             poly = poly.buffer(0)
         if isinstance(poly, Polygon) and poly.area > 0.5:
@@ -212,7 +207,7 @@ def _resample(path: np.ndarray, step: float, most: float) -> np.ndarray:
 
 
 def _floor(scene: Scene) -> float:
-    zs = [min(float(w["a_z"]), float(w["b_z"])) for w in scene if _is_wall(w)]
+    zs = [min(float(w["a_z"]), float(w["b_z"])) for w in scene if is_wall_like(w)]
     return min(zs) if zs else 0.0
 
 
@@ -233,7 +228,7 @@ def _avoid(xy: np.ndarray, scene: Scene, opts: WalkOptions) -> np.ndarray:
     shapes = []
     floor = _floor(scene)
     for e in scene:
-        if _is_wall(e) or e.command in ("make_door", "make_window"):
+        if is_wall_like(e) or e.command in ("make_door", "make_window"):
             continue
         fn = table[e.command]
         got = fn(e, ctx) if fn is not None else None

@@ -49,8 +49,6 @@ class ValueType:
 
     #: the text pattern of a value, as a regular expression (for the fast reader)
     pattern = ""
-    #: whether the value is a Python float (the fast reader checks ranges in bulk)
-    is_real = False
 
     def parse(self, text: str) -> object:
         """Read a value from its text; ``ValueError`` with a message when it is malformed."""
@@ -99,7 +97,6 @@ class Real(ValueType):
     # times faster to match); float() then rejects what NUMBER would, and the
     # reader sends those lines to the diagnosing path.
     pattern = r"-?[0-9.][-0-9.e+]*+"
-    is_real = True
 
     def parse(self, text: str) -> float:
         t = text.strip()

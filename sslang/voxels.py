@@ -59,7 +59,12 @@ def voxelize(points: np.ndarray, voxel_size: float = VOXEL_SIZE, origin: np.ndar
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be > 0 (got {voxel_size})")
-    o = pts.min(axis=0) if origin is None and len(pts) else np.zeros(3) if origin is None else np.asarray(origin)
+    if origin is not None:
+        o = np.asarray(origin)
+    elif len(pts):
+        o = pts.min(axis=0)
+    else:
+        o = np.zeros(3)
     shifted = pts - o
     idx = np.floor(shifted / voxel_size).astype(np.int64)
     if len(idx) == 0:

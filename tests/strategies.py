@@ -14,8 +14,6 @@ from hypothesis import strategies as st
 from sslang import Entity, Language, Scene
 from sslang.values import Boolean, Enum, Ident, Integer, Label, Real, Ref
 
-ALL_EXTENSIONS = ("prim", "curved_wall", "wall_prim", "door_state", "pillar")
-
 
 def real_values(t: Real, grid: bool) -> st.SearchStrategy[float]:
     """Floats of a Real type: anywhere in range, or on its resolution grid (what tokenizers reproduce)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from sslang.geometry import Part, box, yaw_matrix
-from sslang.sampler import Sampler
+from sslang.sampler import Sampler, rounded
 
 
 def stairs(e, ctx) -> list[Part]:
@@ -53,16 +53,15 @@ def emit_stairs(draft) -> None:
     v = draft.plan.extras.get("make_stairs")
     if v is None:
         return
-    r = lambda x: round(float(x), 6) + 0.0  # noqa: E731
-    height = r(draft.plan.height)
+    height = rounded(draft.plan.height)
     draft.add(
         "make_stairs",
-        position_x=r(v["x"]),
-        position_y=r(v["y"]),
+        position_x=rounded(v["x"]),
+        position_y=rounded(v["y"]),
         position_z=0.0,
         angle_z=0.0,
-        width=r(v["width"]),
-        run=r(v["run"]),
+        width=rounded(v["width"]),
+        run=rounded(v["run"]),
         rise=height,
         steps=max(2, min(40, round(height / 0.18))),
     )
