@@ -84,10 +84,12 @@ def fail(message: str, code: int = 1) -> NoReturn:
 
 
 def scene_files(paths: Iterable[str]) -> list[Path]:
-    """Files named, and scene files (``*.ssl``, ``*.txt``) found under folders, sorted."""
+    """Files named (``-`` is stdin), and scene files (``*.ssl``, ``*.txt``) found under folders, sorted."""
     out: list[Path] = []
     for p in map(Path, paths):
-        if p.is_dir():
+        if str(p) == "-":
+            out.append(p)
+        elif p.is_dir():
             out.extend(scene_paths(p))
         elif p.exists():
             out.append(p)

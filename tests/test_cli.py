@@ -174,3 +174,9 @@ def test_help_describes_the_tool():
 def test_console_script_never_prints_a_traceback(args):
     p = subprocess.run([sys.executable, "-m", "sslang", *args], capture_output=True, text=True, check=False)
     assert (p.returncode == 1 and "Traceback" not in p.stderr and ":2:" in p.stderr) or ":3:" in p.stderr
+
+
+def test_check_reads_stdin():
+    r = run("check", "-", input="make_wall, id=0\n")
+    assert r.exit_code == 1 and "<stdin>:1:" in r.stderr and "make_wall is missing" in r.stderr
+    assert run("check", "-", input=(GOLDEN / "base.ssl").read_text()).exit_code == 0
