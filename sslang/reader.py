@@ -223,7 +223,6 @@ class Reader:
             return keep
         return out
 
-    # -- value and scene checks ---------------------------------------------
     def _match_lines(
         self,
         f: _FastLine,
@@ -255,6 +254,7 @@ class Reader:
         if e is not None:
             spill.append(e)
 
+    # -- value and scene checks ---------------------------------------------
     def _check_values(self, e: Entity, filename: str, diags: list[Diagnostic], lenient: bool) -> bool:
         ok = True
         for p, v in zip(e.decl.params, e.values, strict=True):
