@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import sslang
-from sslang.compiler import compile_scene
+from sslang.mesh.compiler import compile_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -99,7 +99,7 @@ def run(quick: bool = False) -> list[dict]:
     }
     rows = []
     try:
-        from sslang.cad import brep_nodes
+        from sslang.mesh.cad import brep_nodes
     except ImportError:
         brep_nodes = None
     for name, scene in scenes.items():

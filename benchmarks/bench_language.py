@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 
 from sslang import load_language
-from sslang.language import _base_fragments, _extension_fragment, build_language
+from sslang.catalog import base_fragments, extension_fragment
+from sslang.language import build_language
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "fixtures"
@@ -158,7 +159,7 @@ def run(quick: bool = False) -> list[dict]:
             }
         )
     for name, exts in (("base", ()), ("base + 5 extensions", ALL)):
-        frags = _base_fragments() + [_extension_fragment(e) for e in exts]
+        frags = base_fragments() + [extension_fragment(e) for e in exts]
         times = []
         for _ in range(3 if quick else 10):
             t = time.perf_counter()

@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from sslang.dataset import MARKER, generate_scene, scene_dir
+from sslang.synth.dataset import MARKER, generate_scene, scene_dir
 
 GOAL = 1.0  # scenes per second per core
 

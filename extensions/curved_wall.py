@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sslang.geometry import Part, prism
-from sslang.sampler import Sampler, rounded
+from sslang.mesh.geometry import Part, prism
+from sslang.synth.draft import Sampler, rounded
 
 #: Samples along the centreline.
 SAMPLES = 48

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from sslang.architecture import door_with_state
-from sslang.geometry import Part
-from sslang.sampler import Sampler
+from sslang.mesh.architecture import door_with_state
+from sslang.mesh.geometry import Part
+from sslang.synth.draft import Sampler
 
 
 def door(e, ctx) -> list[Part]:
@@ -37,7 +37,7 @@ def choose_states(draft) -> None:
 
 def emit_doors(draft) -> None:
     """make_door with its state (the base door sampler's values plus open_degree, hinge_side, open_direction)."""
-    from sslang.floorplan import opening_values
+    from sslang.synth.floorplan import opening_values
 
     for k, o in enumerate(draft.plan.openings):
         if o.kind == "door":

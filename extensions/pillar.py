@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from sslang.geometry import Part, box, cylinder
-from sslang.sampler import Sampler, rounded
+from sslang.mesh.geometry import Part, box, cylinder
+from sslang.synth.draft import Sampler, rounded
 
 
 def pillar(e, ctx) -> Part:

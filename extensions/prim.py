@@ -5,8 +5,8 @@ The parts of a box stand in for the box itself: they are unioned into its node.
 
 from __future__ import annotations
 
-from sslang.geometry import Part, box, cylinder, euler_matrix
-from sslang.sampler import rounded
+from sslang.mesh.geometry import Part, box, cylinder, euler_matrix
+from sslang.synth.draft import rounded
 
 
 def prim(e, ctx) -> Part | None:

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from sslang.geometry import Part, box
-from sslang.sampler import Sampler, rounded
+from sslang.mesh.geometry import Part, box
+from sslang.synth.draft import Sampler, rounded
 
 
 def wall_prim(e, ctx) -> Part:

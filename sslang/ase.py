@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import SslangError
+from .language import load_language
 from .trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -324,8 +325,6 @@ def load_scene_folder(
     ``language`` defaults to the base language, or to the extensions the
     folder's dataset manifest records.
     """
-    from .language import load_language
-
     path = Path(folder)
     if not path.is_dir():
         raise SslangError(f"{path}: not a folder")

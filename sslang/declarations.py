@@ -570,8 +570,8 @@ def read_declarations(fragments: Sequence[Fragment]) -> tuple[list[CommandDecl],
 
     Raises :class:`DeclarationError` naming the file and line of every problem.
 
-    >>> from sslang.language import _base_fragments
-    >>> commands, types = read_declarations(_base_fragments())
+    >>> from sslang.catalog import base_fragments
+    >>> commands, types = read_declarations(base_fragments())
     >>> [c.name for c in commands], types["coord_x"].unit
     (['make_wall', 'make_door', 'make_window', 'make_bbox'], 'm')
     """

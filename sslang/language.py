@@ -22,7 +22,6 @@ import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
-from importlib import metadata, resources
 from pathlib import Path
 from types import MappingProxyType, ModuleType
 from typing import TYPE_CHECKING
@@ -30,19 +29,35 @@ from typing import TYPE_CHECKING
 from lark import Lark
 from lark.exceptions import GrammarError
 
+from .catalog import (
+    ENTRY_POINT_GROUP,
+    available_extensions,
+    base_fragments,
+    extension_commands,
+    extension_fragment,
+    pragma_extensions,
+)
 from .declarations import CommandDecl, Fragment, read_declarations
 from .errors import DeclarationError, Diagnostic, SslangError, suggest
+from .reader import Reader
+from .tokenizer import Tokenizer, make_tokenizer
 from .values import ValueType
 
 if TYPE_CHECKING:
-    from .reader import Reader
     from .scene import Scene
 
-__all__ = ["ENTRY_POINT_GROUP", "Language", "available_extensions", "load_language"]
+# The catalogue's names are re-exported: they were documented here first.
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "Language",
+    "available_extensions",
+    "build_language",
+    "extension_commands",
+    "load_language",
+    "pragma_extensions",
+    "read_scene",
+]
 
-#: Third-party extension packages register here: ``name = "pkg.module"``, with the
-#: declaration ``module.lark`` beside ``module.py``.
-ENTRY_POINT_GROUP = "sslang.extensions"
 _HASH_VERSION = b"sslang-language-1\n"
 
 
@@ -107,8 +122,6 @@ class Language:
 
     @cached_property
     def reader(self) -> Reader:
-        from .reader import Reader
-
         return Reader(self)
 
     @property
@@ -140,10 +153,8 @@ class Language:
         """Read a scene file (UTF-8)."""
         return self.reader.read_file(path, lenient=lenient)
 
-    def tokenizer(self, profile: str = "native", **options: object):
+    def tokenizer(self, profile: str = "native", **options: object) -> Tokenizer:
         """The tokenizer of a profile ("native" or "ase"), built once per option set."""
-        from .tokenizer import make_tokenizer
-
         key = ("tokenizer", profile, tuple(sorted((k, _hashable(v)) for k, v in options.items())))
         if key not in self._cache:
             self._cache[key] = make_tokenizer(self, profile, **options)
@@ -196,105 +207,6 @@ def _build_lark(lang: Language) -> Lark:
         raise DeclarationError([Diagnostic(lang.fragments[0].name, 1, 1, f"grammar conflict: {msg}")]) from None
 
 
-def _base_fragments() -> list[Fragment]:
-    root = resources.files("sslang.grammar")
-    names = sorted(p.name for p in root.iterdir() if p.name.endswith(".lark"))
-    first = ["sslang.lark", "types.lark"]
-    ordered = first + [n for n in names if n not in first]
-    return [Fragment(f"grammar/{n}", root.joinpath(n).read_text(encoding="utf-8")) for n in ordered]
-
-
-def available_extensions() -> dict[str, str]:
-    """Extension names usable with ``--ext``, and where each is declared.
-
-    >>> available_extensions()["prim"]
-    'extensions/prim.lark'
-    """
-    out = {}
-    root = resources.files("sslang.extensions")
-    for p in sorted(root.iterdir(), key=lambda p: p.name):
-        if p.name.endswith(".lark"):
-            out[p.name[:-5]] = f"extensions/{p.name}"
-    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
-        out.setdefault(ep.name, f"entry point {ep.value}")
-    return out
-
-
-@lru_cache(maxsize=1)
-def extension_commands() -> dict[str, str]:
-    """Commands (``make_x``) and parameters (``make_x.key``) declared by the known extensions,
-    and the extension that declares each: for "select it with --ext prim" hints when a file
-    uses a command or a key of an extension that is not selected."""
-    out: dict[str, str] = {}
-    for name in available_extensions():
-        try:
-            text = _extension_fragment(name).text
-        except SslangError:
-            continue
-        for m in re.finditer(r"^(%override\s+)?(make_\w+)\s*:(.*)$", text, re.M):
-            if not m.group(1):
-                out.setdefault(m.group(2), name)
-            for key in re.findall(r'(?:arg|opt)\{"(\w+)"', m.group(3)):
-                out.setdefault(f"{m.group(2)}.{key}", name)
-    return out
-
-
-_PRAGMA = re.compile(r"#\s*ext:\s*([\w\s./\\-]*)")
-
-
-def pragma_extensions(text: str) -> tuple[str, ...]:
-    """Extensions a scene file names in a leading comment, ``# ext: prim door_state``.
-
-    Only comment lines before the first command count.
-
-    >>> pragma_extensions("# ext: prim door_state\\nmake_wall, id=0")
-    ('prim', 'door_state')
-    """
-    for line in text.splitlines():
-        s = line.strip()
-        if not s:
-            continue
-        if not s.startswith("#"):
-            break
-        m = _PRAGMA.match(s)
-        if m:
-            return tuple(m.group(1).split())
-    return ()
-
-
-def _extension_fragment(name: str) -> Fragment:
-    path = Path(name)
-    if name.endswith(".lark") or "/" in name or "\\" in name:
-        if not path.is_file():
-            raise SslangError(f"extension file not found: {name}")
-        module = path.with_suffix(".py")
-        return Fragment(str(path), path.read_text(encoding="utf-8"), path.stem, str(module) if module.is_file() else "")
-    root = resources.files("sslang.extensions")
-    res = root.joinpath(f"{name}.lark")
-    if res.is_file():
-        has_module = root.joinpath(f"{name}.py").is_file()
-        return Fragment(
-            f"extensions/{name}.lark",
-            res.read_text(encoding="utf-8"),
-            name,
-            f"sslang.extensions.{name}" if has_module else "",
-        )
-    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name == name:
-            spec = importlib.util.find_spec(ep.value)
-            if spec is None or spec.origin is None:
-                raise SslangError(f"extension '{name}': module {ep.value} not found")
-            lark_file = Path(spec.origin).with_suffix(".lark")
-            if not lark_file.is_file():
-                raise SslangError(f"extension '{name}': no declaration {lark_file}")
-            return Fragment(str(lark_file), lark_file.read_text(encoding="utf-8"), name, ep.value)
-    known = list(available_extensions())
-    hint = suggest(name, known)
-    raise SslangError(
-        f"unknown extension '{name}'" + (f"; {hint}" if hint else "") + f" (available: {', '.join(known)})"
-    )
-
-
 def load_language(extensions: Iterable[str] = ()) -> Language:
     """The base language plus the named extensions (names, ``.lark`` paths or entry points).
 
@@ -309,7 +221,7 @@ def load_language(extensions: Iterable[str] = ()) -> Language:
 @lru_cache(maxsize=64)
 def _load(extensions: tuple[str, ...]) -> Language:
     # Each extension once, in the order first named.
-    fragments = _base_fragments() + [_extension_fragment(e) for e in dict.fromkeys(extensions)]
+    fragments = base_fragments() + [extension_fragment(e) for e in dict.fromkeys(extensions)]
     return build_language(fragments, tuple(f.extension for f in fragments if f.extension))
 
 
@@ -329,3 +241,18 @@ def build_language(fragments: Sequence[Fragment], extensions: tuple[str, ...] = 
     )
     _ = lang.lark  # grammar conflicts surface when the language loads, not at first use
     return lang
+
+
+def read_scene(
+    text: str, language: Language | None = None, filename: str = "<string>", *, lenient: bool = False
+) -> Scene:
+    """Read scene text with ``language`` (the base language by default).
+
+    >>> scene = read_scene("make_window, id=2000, wall_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, "
+    ...                    "position_z=1.5, width=1.0, height=1.0", lenient=True)
+    >>> len(scene), [str(w).splitlines()[0] for w in scene.warnings]
+    (0, ['<string>:1:31: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
+    """
+    if language is None:
+        language = load_language()
+    return language.read(text, filename, lenient=lenient)

@@ -25,16 +25,20 @@ from dataclasses import dataclass
 from itertools import chain, pairwise, repeat
 from operator import attrgetter, itemgetter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 
+from .catalog import extension_commands
 from .declarations import CommandDecl, Param
 from .errors import Diagnostic, SceneError, suggest
-from .language import Language, extension_commands, load_language
 from .scene import Entity, Scene
 from .values import WORD_PATTERN, Ident, Integer, Label, Real, Ref
 
-__all__ = ["Reader", "read_scene"]
+if TYPE_CHECKING:
+    from .language import Language
+
+__all__ = ["Reader"]
 
 
 @dataclass(frozen=True)
@@ -562,18 +566,3 @@ def _ranges(ids: list[int]) -> str:
         out.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
         i = j + 1
     return ", ".join(out[:6]) + (" ..." if len(out) > 6 else "")
-
-
-def read_scene(
-    text: str, language: Language | None = None, filename: str = "<string>", *, lenient: bool = False
-) -> Scene:
-    """Read scene text with ``language`` (the base language by default).
-
-    >>> scene = read_scene("make_window, id=2000, wall_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, "
-    ...                    "position_z=1.5, width=1.0, height=1.0", lenient=True)
-    >>> len(scene), [str(w).splitlines()[0] for w in scene.warnings]
-    (0, ['<string>:1:31: warning: make_window wall0_id=0: no make_wall with id 0 (line skipped)'])
-    """
-    if language is None:
-        language = load_language()
-    return language.read(text, filename, lenient=lenient)

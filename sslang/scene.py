@@ -12,6 +12,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .writer import write_scene
+
 if TYPE_CHECKING:
     from .declarations import CommandDecl
     from .language import Language
@@ -246,8 +248,6 @@ class Scene:
 
     def write(self) -> str:
         """The scene as text (see :func:`sslang.writer.write_scene`)."""
-        from .writer import write_scene
-
         return write_scene(self)
 
     def __repr__(self) -> str:

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .catalog import base_commands
 from .declarations import CommandDecl, Param
 from .errors import TokenizeError
 from .scene import Entity, Scene
@@ -477,9 +478,7 @@ class AseTokenizer(Tokenizer):
 
         # The release's 42 types are those of the base declarations; parameters an
         # extension adds (to a base command or its own) get types after NUM.
-        from .language import load_language
-
-        released = load_language().commands
+        released = base_commands()
         for c in base:
             add_types(c, released[c].keys)
         self.slot_names.append("NUM")

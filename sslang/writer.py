@@ -8,7 +8,10 @@ are already canonical, so reading and writing one gives back the same bytes
 
 from __future__ import annotations
 
-from .scene import Entity, Scene
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .scene import Entity, Scene
 
 __all__ = ["write_entity", "write_scene"]
 

@@ -19,10 +19,10 @@ from sslang.ase import (
     write_points,
     write_trajectory,
 )
-from sslang.raycast import RayCaster, embree_available
-from sslang.sampler import scene_rng
-from sslang.simulate import simulate_points
-from sslang.trajectory import rooms_of, walkthrough
+from sslang.synth.raycast import RayCaster, embree_available
+from sslang.synth.sampler import scene_rng
+from sslang.synth.simulate import simulate_points
+from sslang.synth.walk import rooms_of, walkthrough
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SCENE_0 = SHARED / "fixtures" / "ase" / "scene_0"

@@ -10,9 +10,10 @@ import pytest
 import trimesh
 
 import sslang
-from sslang.compiler import CompileOptions, check_watertight, compile_scene, geometry_table
 from sslang.errors import SceneError, SslangError
 from sslang.language import available_extensions
+from sslang.mesh.compiler import CompileOptions, compile_scene, geometry_table
+from sslang.mesh.kernel import check_watertight
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
@@ -62,7 +63,7 @@ def test_user_extension_by_path_brings_its_geometry(tmp_path):
         '%extend command: make_stool\nmake_stool: "make_stool" arg{"id", ident{"7000"}} arg{"position_x", coord_x}\n'
     )
     (tmp_path / "stool.py").write_text(
-        "from sslang.geometry import cylinder\n"
+        "from sslang.mesh.geometry import cylinder\n"
         "GEOMETRY = {'make_stool': lambda e, ctx: cylinder((e['position_x'], 0, 0.25), 0.2, 0.5)}\n"
     )
     lang = sslang.load_language([str(tmp_path / "stool.lark")])

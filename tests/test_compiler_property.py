@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import sslang
-from sslang.compiler import compile_scene
+from sslang.mesh.compiler import compile_scene
 from sslang.values import Enum, Ident, Integer, Label, Real, Ref
 
 LANG = sslang.load_language(["prim", "curved_wall", "wall_prim", "door_state", "pillar"])

@@ -73,8 +73,8 @@ def test_every_command_has_parser_writer_and_tokenizer_entries(selection):
 @pytest.mark.parametrize("selection", list(LANGUAGES), ids=list(LANGUAGES))
 def test_every_command_has_geometry_a_sampler_and_decoding_states(selection):
     from sslang.automaton import build_automaton
-    from sslang.compiler import geometry_table
-    from sslang.sampler import sampler_table
+    from sslang.mesh.compiler import geometry_table
+    from sslang.synth.sampler import sampler_table
 
     lang = load_language(LANGUAGES[selection])
     geometry, samplers = geometry_table(lang), sampler_table(lang)

@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from sslang import DeclarationError, SslangError, load_language
+from sslang.catalog import base_fragments
 from sslang.declarations import Fragment
-from sslang.language import _base_fragments, build_language
+from sslang.language import build_language
 from sslang.values import Enum, Ident, Label, Real, Ref
 
 HERE = Path(__file__).resolve().parent
@@ -65,7 +66,7 @@ def test_language_is_cached_immutable_and_hashed(base):
     assert load_language(["prim"]) is load_language(["prim"])
     assert load_language(["prim"]).hash != base.hash
     # Same declarations, same hash, however they are loaded.
-    again = build_language(_base_fragments())
+    again = build_language(base_fragments())
     assert again.hash == base.hash and again is not base
     with pytest.raises(TypeError):
         base.commands["make_x"] = None  # a read-only mapping
@@ -74,7 +75,7 @@ def test_language_is_cached_immutable_and_hashed(base):
 
 
 def test_hash_depends_on_declaration_text():
-    frags = _base_fragments()
+    frags = base_fragments()
     changed = [Fragment(f.name, f.text.replace('"25.6"', '"30.0"')) for f in frags]
     assert build_language(changed).hash != build_language(frags).hash
 

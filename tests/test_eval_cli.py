@@ -120,7 +120,7 @@ def test_fallback_overlay_draws_without_the_renderer(tmp_path, monkeypatch):
     from sslang import load_language
     from sslang.metrics.plots import plot_overlay
 
-    monkeypatch.setitem(sys.modules, "sslang.render", None)  # as if render.py did not exist
+    monkeypatch.setitem(sys.modules, "sslang.mesh.render", None)  # as if render.py did not exist
     lang = load_language()
     out = plot_overlay(lang.read(SHIFTED), lang.read(GT), tmp_path / "o.png")
     assert out.read_bytes()[:4] == b"\x89PNG"

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 import sslang
 from sslang.cli import main
-from sslang.compiler import compile_scene
+from sslang.mesh.compiler import compile_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL = ["prim", "curved_wall", "wall_prim", "door_state", "pillar"]

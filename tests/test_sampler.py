@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from shapely.geometry import Point, Polygon
 
 from sslang import SslangError, load_language
-from sslang.compiler import CompileOptions, compile_scene
-from sslang.sampler import sample_scene, sampler_table
-from sslang.trajectory import rooms_of
+from sslang.mesh.compiler import CompileOptions, compile_scene
+from sslang.synth.sampler import sample_scene, sampler_table
+from sslang.synth.walk import rooms_of
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 24  # scenes per statistical check

@@ -12,11 +12,11 @@ from click.testing import CliRunner
 from sslang import SslangError, load_language
 from sslang.ase import load_scene_folder
 from sslang.cli import main
-from sslang.dataset import MARKER, scene_dir, synthesize
-from sslang.raycast import embree_available
-from sslang.sampler import sample_scene, scene_rng
-from sslang.simulate import simulate_points
-from sslang.trajectory import rooms_of, walkthrough
+from sslang.synth.dataset import MARKER, scene_dir, synthesize
+from sslang.synth.raycast import embree_available
+from sslang.synth.sampler import sample_scene, scene_rng
+from sslang.synth.simulate import simulate_points
+from sslang.synth.walk import rooms_of, walkthrough
 
 SEED, SCENES = 1, 3
 # Without embreex the numpy ray caster is minutes per apartment: point clouds need Embree here.

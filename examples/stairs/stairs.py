@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from sslang.geometry import Part, box, yaw_matrix
-from sslang.sampler import Sampler, rounded
+from sslang.mesh.geometry import Part, box, yaw_matrix
+from sslang.synth.draft import Sampler, rounded
 
 
 def stairs(e, ctx) -> list[Part]:

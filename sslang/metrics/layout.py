@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..scene import Entity, Scene
-from .corners import ORDERED_CLASSES, layout_points
+from .corners import LAYOUT_CLASSES, ORDERED_CLASSES, layout_points
 from .matching import ClassMatch, canonical_order, match
 
 __all__ = ["THRESHOLDS_CM", "entity_distance", "entity_distances", "match_layout"]
@@ -112,7 +112,5 @@ def _order(points: np.ndarray) -> np.ndarray:
 
 
 def _class_order(cls: str) -> tuple[int, str]:
-    from .corners import LAYOUT_CLASSES
-
     order = list(LAYOUT_CLASSES.values())
     return (order.index(cls) if cls in order else len(order), cls)

@@ -1,6 +1,6 @@
 """PNG figures: F1 against threshold per class, and floor-plan overlays of scenes.
 
-Overlays use the compiler's renderer (``sslang.render.render_plan``) when it is installed; until
+Overlays use the compiler's renderer (``sslang.mesh.render.render_plan``) when it is installed; until
 then, and if it fails, a simple matplotlib top view is drawn here. Either way the ground truth is
 drawn in black and the prediction in red (the renderer's ``scene`` and ``compare`` colours).
 """
@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..mesh.render import render_plan
 from ..scene import Scene
 from .boxes import rectangle
 from .corners import entity_points, layout_class
@@ -108,15 +109,10 @@ def plot_overlay(pred: Scene | None, gt: Scene, out_path: str | Path, title: str
     """Draw the prediction over the ground truth (top view) into ``out_path``."""
     out_path = Path(out_path)
     try:
-        from ..render import render_plan  # the compiler's renderer, when present
-    except ImportError:
-        render_plan = None
-    if render_plan is not None:
-        try:
-            render_plan(gt, out_path, compare=pred, title=title)
-            return out_path
-        except Exception:  # a renderer failure must not stop an evaluation: fall back
-            pass
+        render_plan(gt, out_path, compare=pred, title=title)
+        return out_path
+    except Exception:  # a renderer failure must not stop an evaluation: fall back
+        pass
     return _fallback_overlay(pred, gt, out_path, title)
 
 

@@ -1,7 +1,7 @@
 """Random valid scenes, derived from the declarations: the sampler registry and its dispatch.
 
 Every command of a Language must have a sampler, found in ``SAMPLER`` of
-:mod:`sslang.floorplan` (the base commands) or of the Python module beside an
+:mod:`sslang.synth.floorplan` (the base commands) or of the Python module beside an
 extension's ``.lark`` (a later extension overrides an earlier one, as
 door_state's ``make_door`` does); a command without one is an error naming it,
 never silently nothing — the same rule as the compiler's ``GEOMETRY``.
@@ -10,8 +10,8 @@ A sampler entry is a function ``emit(draft)`` that adds the command's entities
 to the draft, or a :class:`Sampler` that also has a ``plan(draft)`` hook run
 before anything is emitted, to change the layout (curve a wall, place a
 pillar where nothing stands, choose door states). A scene is sampled in three
-steps: the floor plan and its furniture (:mod:`sslang.floorplan`,
-:mod:`sslang.furnish`), the plan hooks in the language's dependency order,
+steps: the floor plan and its furniture (:mod:`sslang.synth.floorplan`,
+:mod:`sslang.synth.furnish`), the plan hooks in the language's dependency order,
 then the emitters in that order. A scene that would not fit the native
 tokenizer's length loses its least important objects (with everything that
 refers to them) until it does.
@@ -30,107 +30,26 @@ True
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from .errors import SslangError
-from .scene import Entity, Scene
-from .values import Ref
+from ..errors import SslangError
+from ..scene import Scene
+from ..values import Ref
+from . import floorplan
+from .draft import Draft, SampleOptions, Sampler, rounded, scene_rng
+from .floorplan import sample_plan
+from .plan import Plan, PlanOptions
 
 if TYPE_CHECKING:
-    from .floorplan import Plan, PlanOptions
-    from .language import Language
+    from ..language import Language
 
 __all__ = ["Draft", "SampleOptions", "Sampler", "rounded", "sample_scene", "sampler_table", "scene_rng"]
 
 
-@dataclass(frozen=True)
-class Sampler:
-    """A command's sampler: ``emit`` adds its entities; ``plan`` (optional) edits the layout first."""
-
-    emit: Callable[[Draft], None]
-    plan: Callable[[Draft], None] | None = None
-
-
-@dataclass(frozen=True)
-class SampleOptions:
-    """How scenes are sampled."""
-
-    max_tokens: int = 2048  # the native tokenizer's length a scene must fit
-    plan: PlanOptions | None = None  # layout options (default: PlanOptions())
-
-
-class Draft:
-    """A scene being sampled: its language, layout, random stream and the entities emitted so far."""
-
-    def __init__(self, language: Language, plan: Plan, rng: np.random.Generator):
-        self.language = language
-        self.plan = plan
-        self.rng = rng
-        self.entities: list[Entity] = []
-        self._ids: dict[str, dict[object, int]] = {}
-        self._next: dict[str, int] = {}
-
-    def add(self, command: str, key: object = None, **values: object) -> Entity:
-        """Add an entity of ``command``; its own id (if it has one) is the command's next.
-
-        ``key`` names the plan element it comes from, so other commands find its id
-        (:meth:`id_of`). Optional parameters left out take their defaults.
-        """
-        decl = self.language.command(command)
-        ident = decl.ident
-        if ident is not None and ident.key not in values:
-            n = self._next.get(command, ident.type.first)  # type: ignore[attr-defined]
-            self._next[command] = n + 1
-            values[ident.key] = n
-            if key is not None:
-                self._ids.setdefault(command, {})[key] = n
-        e = Entity.make(self.language, command, **values)
-        self.entities.append(e)
-        return e
-
-    def id_of(self, command: str, key: object) -> int:
-        """The id given to the entity of ``command`` made from plan element ``key``."""
-        try:
-            return self._ids[command][key]
-        except KeyError:
-            raise SslangError(f"sampler: no {command} was emitted for {key!r}") from None
-
-    def emitted(self, command: str) -> list[Entity]:
-        return [e for e in self.entities if e.command == command]
-
-
-def rounded(x: float) -> float:
-    """A sampled value as emitters write it: rounded to micrometres, ``-0.0`` made ``0.0``.
-
-    Short lines, and sums such as "on top of the table" touch exactly.
-
-    >>> rounded(1.23456789), rounded(-1e-9)
-    (1.234568, 0.0)
-    """
-    return round(float(x), 6) + 0.0
-
-
-def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
-    """The random stream ``stream`` of scene ``index`` of a dataset seeded ``seed``.
-
-    Streams: 0 layout, 1 emission, 2 trajectory, 3 point cloud, 4 the extensions' plan hooks.
-    Nothing else feeds a scene.
-
-    >>> float(scene_rng(1, 2).random()) == float(scene_rng(1, 2).random())
-    True
-    """
-    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), int(stream)]))
-
-
 @lru_cache(maxsize=64)
 def _table(language: Language) -> dict[str, Sampler]:
-    from . import floorplan
-
     table: dict[str, Sampler] = {k: _as_sampler(v) for k, v in floorplan.SAMPLER.items()}
     for _ext, mod in language.extension_modules():
         table.update({k: _as_sampler(v) for k, v in getattr(mod, "SAMPLER", {}).items()})
@@ -163,8 +82,6 @@ def sampler_table(language: Language) -> Mapping[str, Sampler]:
 
 def sample_scene(language: Language, seed: int, index: int = 0, options: SampleOptions | None = None) -> Scene:
     """Scene ``index`` of the dataset seeded ``seed``, in ``language`` (see the module docstring)."""
-    from .floorplan import PlanOptions, sample_plan
-
     opts = options or SampleOptions()
     table = sampler_table(language)
     plan = sample_plan(scene_rng(seed, index, 0), opts.plan or PlanOptions())

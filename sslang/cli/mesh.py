@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING
 
 import click
 
-from .cli import SCENE_SUFFIXES, ext_option, fail, language_of, read_or_exit
-from .errors import SceneError, SslangError
+from ..errors import SceneError, SslangError
+from .inputs import SCENE_SUFFIXES, ext_option, fail, language_of, read_or_exit
 
 if TYPE_CHECKING:
-    from .compiler import CompileOptions
+    from ..mesh.compiler import CompileOptions
 
 __all__ = ["compile_command", "render_command"]
 
@@ -21,7 +21,7 @@ __all__ = ["compile_command", "render_command"]
 def _options(
     thickness: float, no_leaves: bool, no_panes: bool, bboxes: str, slabs: bool, strict: bool
 ) -> CompileOptions:
-    from .compiler import CompileOptions
+    from ..mesh.compiler import CompileOptions
 
     try:
         return CompileOptions(
@@ -37,7 +37,7 @@ def _options(
 
 
 def _compile(scene, options):
-    from .compiler import compile_scene
+    from ..mesh.compiler import compile_scene
 
     try:
         model = compile_scene(scene, options)
@@ -133,7 +133,7 @@ def compile_command(
       sslang compile examples/extensions.ssl -o ext.glb --ext prim --ext curved_wall \\
           --ext wall_prim --ext door_state --ext pillar
     """
-    from .export import FORMATS, export, file_kind
+    from ..mesh.export import FORMATS, export, file_kind
 
     out = Path(output)
     _guard_output(path, out, force)
@@ -199,7 +199,7 @@ def render_command(
       sslang render examples/apartment.ssl --view 3d -o view.png
       sslang render data/scene_000000 -o scene.png
     """
-    from . import render
+    from ..mesh import render
 
     out = Path(output)
     _guard_output(path, out, force)

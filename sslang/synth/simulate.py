@@ -1,7 +1,7 @@
 """Simulated semi-dense point clouds: what Aria's SLAM would see walking through a scene.
 
 The surfaces come from the compiler, built the way ASE's ground truth means
-them: walls ``inside``-aligned (:class:`~sslang.compiler.CompileOptions`), so
+them: walls ``inside``-aligned (:class:`~sslang.mesh.compiler.CompileOptions`), so
 the face seen from a room lies on the wall's zero-thickness line and a
 partition is solid between its two walls; floor and ceiling slabs under and
 over every room, the doorway thresholds between partition walls filled; door
@@ -20,9 +20,9 @@ outliers. What no keyframe sees stays empty, as in real captures.
 
 >>> import numpy as np
 >>> from sslang import load_language
->>> from sslang.floorplan import PlanOptions
->>> from sslang.sampler import SampleOptions, sample_scene, scene_rng
->>> from sslang.trajectory import walkthrough
+>>> from sslang.synth.floorplan import PlanOptions
+>>> from sslang.synth.sampler import SampleOptions, sample_scene, scene_rng
+>>> from sslang.synth.walk import walkthrough
 >>> scene = sample_scene(load_language(), 3, 0, SampleOptions(plan=PlanOptions(max_rooms=1)))
 >>> cloud = simulate_points(scene, walkthrough(scene, scene_rng(3, 0, 2)), scene_rng(3, 0, 3))
 >>> len(cloud) > 10_000
@@ -38,11 +38,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .ase import PointCloud
+from ..ase import PointCloud
+from ..mesh.compiler import CompileOptions, compile_scene
+from ..mesh.kernel import mesh_arrays
+from .raycast import RayCaster
+from .walk import rooms_of
 
 if TYPE_CHECKING:
-    from .scene import Scene
-    from .trajectory import Trajectory
+    from ..scene import Scene
+    from ..trajectory import Trajectory
 
 __all__ = ["SimOptions", "SimulationMesh", "simulate_points", "simulation_mesh"]
 
@@ -101,8 +105,6 @@ class SimulationMesh:
 def simulation_mesh(scene: Scene, options: SimOptions | None = None) -> SimulationMesh:
     """Compile ``scene`` into the surfaces a point cloud observes (see the module docstring)."""
     from manifold3d import Manifold, Mesh, OpType
-
-    from .compiler import CompileOptions, compile_scene, mesh_arrays
 
     opts = options or SimOptions()
     door = scene.language.commands.get("make_door")
@@ -241,8 +243,6 @@ def _by_room(scene: Scene, pts: np.ndarray, cams: np.ndarray) -> list[tuple[np.n
     """Per room: which points lie in it (or on its walls) and which keyframes were taken in it."""
     import shapely
 
-    from .trajectory import rooms_of
-
     out = []
     for poly, _ in rooms_of(scene):
         grown = poly.buffer(0.06, join_style="mitre")
@@ -268,7 +268,6 @@ def simulate_points(
 
     ``timings`` (if given) receives seconds spent compiling and ray casting.
     """
-    from .raycast import RayCaster
 
     opts = options or SimOptions()
     clock = time.perf_counter()

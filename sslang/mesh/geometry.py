@@ -2,7 +2,7 @@
 
 A command's geometry is a plain function ``fn(entity, ctx) -> Part | list[Part]``
 registered in its module's ``GEOMETRY`` mapping (``{"make_pillar": fn}``): the
-base commands in :mod:`sslang.architecture`, an extension's in the ``.py``
+base commands in :mod:`sslang.mesh.architecture`, an extension's in the ``.py``
 beside its ``.lark``. A :class:`Part` is a kernel-independent description of one
 solid — a box, an upright cylinder or an extruded polygon, posed by a 3×4
 ``[R | t]`` transform — and what to do with it:
@@ -12,7 +12,7 @@ solid — a box, an upright cylinder or an extruded polygon, posed by a 3×4
   (``replace=True`` stands in for that entity's own solids, as object parts do for their box);
 - ``part.cut_from(command, *ids)``: subtract from referenced entities (openings).
 
-The compiler (:mod:`sslang.compiler`) evaluates parts with manifold3d; the
+The compiler (:mod:`sslang.mesh.compiler`) evaluates parts with manifold3d; the
 STEP route evaluates the same parts with build123d, the IFC writer turns them
 into extruded area solids, the floor plan draws their footprints.
 
@@ -34,8 +34,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .compiler import Context
-    from .scene import Entity
+    from ..scene import Entity
+    from .context import Context
 
 __all__ = [
     "IDENTITY",

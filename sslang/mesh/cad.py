@@ -1,6 +1,6 @@
 """The B-rep route (build123d / OpenCascade, extra ``sslang[cad]``): STEP export.
 
-The same :class:`~sslang.geometry.Part` lists the mesh compiler uses are
+The same :class:`~sslang.mesh.geometry.Part` lists the mesh compiler uses are
 evaluated as exact solids: each node is the fusion of its parts minus its
 cutters, named and coloured as in GLB. STEP is written in metres.
 """
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import SslangError
+from ..errors import SslangError
 
 if TYPE_CHECKING:
     from .compiler import CompiledScene

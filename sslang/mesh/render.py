@@ -25,15 +25,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .ase import load_points
-from .errors import SslangError
+from ..ase import load_points, load_scene_folder
+from ..errors import SslangError
+from .compiler import CompileOptions, class_color, geometry_table
+from .context import Context
 from .geometry import Part, as_parts
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
+    from ..scene import Scene
     from .compiler import CompiledScene
-    from .scene import Scene
 
 __all__ = ["load_points", "plot_plan", "render_3d", "render_folder", "render_plan"]
 
@@ -72,8 +74,6 @@ def plot_plan(
     names at box centres.
     """
     from matplotlib.patches import Arc, Polygon
-
-    from .compiler import CompileOptions, Context, class_color, geometry_table
 
     table = geometry_table(scene.language)
     ctx = Context(scene, CompileOptions(door_leaves=False, window_panes=False))
@@ -261,8 +261,6 @@ def render_plan(
             Line2D([], [], color=DOOR, label="door"),
             Line2D([], [], color=WINDOW, label="window"),
         ]
-        from .compiler import class_color
-
         classes = sorted({str(e["class"]) for e in scene.of("make_bbox")})
         handles += [
             Patch(facecolor=(*_rgb(class_color(c)), 0.25), edgecolor=_rgb(class_color(c)), label=c.replace("_", " "))
@@ -350,14 +348,12 @@ def render_folder(
     its trajectory.
 
     >>> import tempfile, pathlib
-    >>> from sslang.dataset import synthesize, scene_dir
+    >>> from sslang.synth.dataset import synthesize, scene_dir
     >>> root = pathlib.Path(tempfile.mkdtemp()) / "d"
     >>> _ = synthesize(root, 1, seed=2, points=False, progress=False)
     >>> render_folder(scene_dir(root, 0), root / "p.png").stat().st_size > 1000
     True
     """
-    from .ase import load_scene_folder
-
     f = load_scene_folder(folder, language)  # type: ignore[arg-type]
     if f.scene is None:
         raise SslangError(f"{folder}: no ase_scene_language.txt to draw")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from .cli import ext_option, fail, language_of
-from .errors import SslangError
+from ..errors import SslangError
+from .inputs import ext_option, fail, language_of
 
 __all__ = ["synth_command"]
 
@@ -54,7 +54,7 @@ def synth_command(
       sslang synth --out data --scenes 100000 --shard 3/16     # one of 16 array jobs
       sslang synth --out data-ext --scenes 100 --ext prim --ext door_state
     """
-    from .dataset import synthesize
+    from ..synth.dataset import synthesize
 
     lang = language_of(exts)
     try:

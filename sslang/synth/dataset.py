@@ -28,8 +28,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .ase import LANGUAGE_FILE, POINTS_FILE, TRAJECTORY_FILE, write_atomic, write_points, write_trajectory
-from .errors import SslangError
+from ..ase import LANGUAGE_FILE, POINTS_FILE, TRAJECTORY_FILE, write_atomic, write_points, write_trajectory
+from ..errors import SslangError
+from ..language import load_language
+from .draft import scene_rng
+from .sampler import sample_scene
+from .simulate import simulate_points
+from .walk import rooms_of, walkthrough
 
 __all__ = ["FORMAT", "MARKER", "Summary", "generate_scene", "scene_dir", "synthesize"]
 
@@ -60,11 +65,6 @@ def generate_scene(
     root: str | Path, index: int, seed: int, extensions: Sequence[str] = (), *, points: bool = True
 ) -> dict[str, object]:
     """Make scene ``index`` of the dataset under ``root``; returns its counts and stage timings."""
-    from .language import load_language
-    from .sampler import sample_scene, scene_rng
-    from .simulate import simulate_points
-    from .trajectory import walkthrough
-
     lang = load_language(tuple(extensions))
     timings: dict[str, float] = {}
     clock = time.perf_counter()
@@ -99,8 +99,6 @@ def generate_scene(
 
 
 def _rooms(scene) -> int:
-    from .trajectory import rooms_of
-
     return len(rooms_of(scene))
 
 
@@ -110,8 +108,6 @@ def _job(args: tuple) -> dict[str, object]:
 
 
 def _manifest(seed: int, extensions: Sequence[str], points: bool) -> dict[str, object]:
-    from .language import load_language
-
     lang = load_language(tuple(extensions))
     return {
         "format": FORMAT,

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import SslangError
+from ..errors import SslangError
 
 if TYPE_CHECKING:
     from .compiler import CompiledScene

@@ -10,7 +10,7 @@ the 3D extent of what is already there, including the space doors need to
 swing and the wall under a window. Objects that do not fit are left out.
 
 >>> import numpy as np
->>> from sslang.floorplan import PlanOptions, sample_plan
+>>> from sslang.synth.floorplan import PlanOptions, sample_plan
 >>> plan = sample_plan(np.random.default_rng(3), PlanOptions(min_rooms=2, max_rooms=2))
 >>> len(plan.items) > 4, {r.kind for r in plan.rooms} <= set(PROGRAMS)
 (True, True)
@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 from shapely.geometry import Point, Polygon
 
-from .floorplan import Item, Plan
+from .plan import Item, Plan
 
 __all__ = ["CATALOG", "PROGRAMS", "furnish"]
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from .cli import ext_option, fail, language_of
-from .errors import SceneError
+from ..errors import SceneError
+from .inputs import ext_option, fail, language_of
 
 __all__ = ["eval_command"]
 
@@ -64,8 +64,8 @@ def eval_command(
       sslang eval preds/ ase_val/ --json > scores.json
       sslang eval preds/ ase_val/ --plots figures/
     """
-    from .metrics.pairing import evaluate_paths
-    from .metrics.report import format_report, to_json
+    from ..metrics.pairing import evaluate_paths
+    from ..metrics.report import format_report, to_json
 
     if plots_dir is not None and not force and Path(plots_dir).is_dir() and any(Path(plots_dir).iterdir()):
         fail(f"{plots_dir} is not empty; figures there would be overwritten (use --force)")
@@ -85,7 +85,7 @@ def eval_command(
     if len(ev.warnings) > _MAX_WARNINGS:
         click.echo(f"warning: … and {len(ev.warnings) - _MAX_WARNINGS} more (all of them are in --json)", err=True)
     if plots_dir is not None:
-        from .metrics.plots import overlay_name, plot_f1_curves, plot_overlay
+        from ..metrics.plots import overlay_name, plot_f1_curves, plot_overlay
 
         out = Path(plots_dir)
         written = plot_f1_curves(ev, out)

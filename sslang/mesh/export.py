@@ -7,7 +7,7 @@ STL hold one mesh: the union of all nodes, so that it stays watertight when a
 reader merges vertices; PLY carries per-face colours.
 
 >>> from sslang import load_language
->>> from sslang.compiler import compile_scene
+>>> from sslang.mesh.compiler import compile_scene
 >>> scene = load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
 ...                              "b_z=0.0, height=2.5, thickness=0.0")
 >>> tm = to_trimesh_scene(compile_scene(scene))
@@ -22,7 +22,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import SslangError
+from .. import __version__
+from ..errors import SslangError
+from .bim import export_ifc
+from .cad import export_step
+from .kernel import check_watertight, mesh_arrays, repair_slivers
 
 if TYPE_CHECKING:
     import trimesh
@@ -72,8 +76,6 @@ def to_trimesh_scene(model: CompiledScene) -> trimesh.Scene:
     from trimesh.visual import TextureVisuals
     from trimesh.visual.material import PBRMaterial
 
-    from . import __version__
-
     out = trimesh.Scene()
     for name, node in model.nodes.items():
         mesh = trimesh.Trimesh(node.vertices, node.faces, process=False)
@@ -122,8 +124,6 @@ def union_mesh(model: CompiledScene) -> trimesh.Trimesh:
 
     if not model.nodes:
         raise SslangError(f"{model.source.filename}: the scene has no solids to write")
-    from .compiler import check_watertight, mesh_arrays, repair_slivers
-
     solids = list(model.manifolds.values())
     u = Manifold.batch_boolean(solids, OpType.Add) if len(solids) > 1 else solids[0]
     if u.status() != Error.NoError:
@@ -149,19 +149,13 @@ def export(model: CompiledScene, path: str | Path, file_type: str | None = None)
 
     Every mesh is checked watertight before it is written.
     """
-    from .compiler import check_watertight
-
     path = Path(path)
     kind = file_kind(path, file_type)
     if kind not in FORMATS:
         raise SslangError(f"{path}: unknown output type '{kind}' (use one of: {', '.join(FORMATS)})")
     if kind == "step":
-        from .cad import export_step
-
         return export_step(model, path)
     if kind == "ifc":
-        from .bim import export_ifc
-
         return export_ifc(model, path)
     if kind == "glb":
         data = to_trimesh_scene(model).export(file_type="glb")

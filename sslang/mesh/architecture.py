@@ -1,11 +1,11 @@
 """Geometry of the base commands: walls, doors, windows and object boxes.
 
-Each function turns one entity into :class:`~sslang.geometry.Part` objects;
+Each function turns one entity into :class:`~sslang.mesh.geometry.Part` objects;
 ``GEOMETRY`` is the dispatch table the compiler reads (extensions declare theirs
 the same way, in the module beside their ``.lark``).
 
 >>> from sslang import load_language
->>> from sslang.compiler import CompileOptions, Context
+>>> from sslang.mesh.compiler import CompileOptions, Context
 >>> scene = load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
 ...                              "b_z=0.0, height=2.5, thickness=0.0")
 >>> [p.size for p in wall(scene[0], Context(scene, CompileOptions()))]
@@ -22,8 +22,8 @@ import numpy as np
 from .geometry import Part, box, frame_matrix, yaw_matrix
 
 if TYPE_CHECKING:
-    from .compiler import Context
-    from .scene import Entity
+    from ..scene import Entity
+    from .context import Context
 
 __all__ = ["COLOR", "GEOMETRY", "bbox", "door", "opening", "wall", "window"]
 
