@@ -15,6 +15,7 @@ Rows (see benchmarks/run.py):
 from __future__ import annotations
 
 import gc
+import os
 import time
 from contextlib import contextmanager
 from typing import Any
@@ -93,7 +94,8 @@ def bench_build(quick: bool) -> list[dict]:
 # -- mask + advance ---------------------------------------------------------------
 
 
-def _time_batch(auto: Automaton, walks: np.ndarray, backend: str, steps: int) -> np.ndarray:
+def _time_batch(auto: Automaton, walks: np.ndarray, backend: str, steps: int, origin: list | None = None) -> np.ndarray:
+    """Per-sequence ns of apply + advance; with ``origin`` (one per row) the batch has its own mask rows."""
     b_size, length = walks.shape
     if backend == "torch":
         import torch
@@ -110,7 +112,7 @@ def _time_batch(auto: Automaton, walks: np.ndarray, backend: str, steps: int) ->
     clock = time.perf_counter_ns
     done = 0
     while done < steps:
-        batch = auto.start(b_size, length, backend=backend)
+        batch = auto.start(b_size, length, backend=backend, origin=origin)
         for t in range(1, length):
             if done == steps:
                 break
@@ -205,32 +207,45 @@ def bench_steps(quick: bool) -> list[dict]:
         ("torch", 1, n1 // (4 if quick else 1)),
         ("numpy", 64, (2_000 if quick else 62_500)),
         ("torch", 64, (2_000 if quick else 62_500)),
+        # Every row with its own origin: the same step, over the batch's own copy of the mask rows.
+        ("numpy", -64, (2_000 if quick else 62_500)),
+        ("torch", -64, (2_000 if quick else 62_500)),
     ]
     try:
         import torch  # noqa: F401
     except ImportError:
         configs = [c for c in configs if c[0] != "torch"]
+    plain: dict[str, float] = {}
     for backend, b, steps in configs:
+        origins = None
+        if b < 0:  # per-row origins (a voxel shift or point-cloud corner per scene)
+            b = -b
+            origins = [(0.05 * (i % 7), -0.1 * (i % 5), 0.02 * i) for i in range(b)]
         with _quiet():
             # Warm-up (tables built, caches and allocator settled), then the timed run.
-            _time_cursor(auto, walks, 2000) if backend == "cursor" else _time_batch(auto, walks[:b], backend, 200)
-            ns = (
-                _time_cursor(auto, walks, steps)
-                if backend == "cursor"
-                else _time_batch(auto, walks[:b], backend, steps)
-            )
+            if backend == "cursor":
+                _time_cursor(auto, walks, 2000)
+                ns = _time_cursor(auto, walks, steps)
+            else:
+                _time_batch(auto, walks[:b], backend, 200, origins)
+                ns = _time_batch(auto, walks[:b], backend, steps, origins)
         med, p999, mx = _stats(ns)
-        name = f"mask + advance, {backend}, batch {b}"
+        name = f"mask + advance, {backend}, batch {b}" + (", an origin per row" if origins else "")
+        if b == 64 and origins is None:
+            plain[backend] = med
         seq_steps = steps * b
         for metric, value in (("median", med), ("p99.9", p999), ("max", mx)):
+            baseline, ratio = ("goal 1000 ns at batch 64", 1000.0 / value) if b == 64 else (None, None)
+            if origins is not None and metric == "median" and backend in plain:
+                baseline, ratio = f"{backend}, batch 64, no origin (this run)", plain[backend] / value
             rows.append(
                 dict(
                     benchmark=name,
                     metric=metric,
                     value=value,
                     unit="ns / sequence / token",
-                    baseline="goal 1000 ns at batch 64" if b == 64 else None,
-                    ratio=1000.0 / value if b == 64 else None,
+                    baseline=baseline,
+                    ratio=ratio,
                     steps=steps,
                     sequence_tokens=seq_steps,
                 )
@@ -437,6 +452,23 @@ def to_lark(rules: dict) -> str:
     )
 
 
+#: Engines the run may leave out, named explicitly: SSLANG_BENCH_SKIP=xgrammar,llguidance
+SKIP_ENV = "SSLANG_BENCH_SKIP"
+
+
+def _missing(engine: str, error: Exception, notes: list[dict]) -> None:
+    """An engine that cannot run fails the benchmark run, unless it is skipped by name: a row that
+    silently disappears reads as a comparison that was made."""
+    skip = {x.strip() for x in os.environ.get(SKIP_ENV, "").split(",") if x.strip()}
+    if engine in skip:
+        notes.append(dict(benchmark=engine, metric=f"skipped ({SKIP_ENV})", value=None, unit=str(error)[:80]))
+        return
+    raise RuntimeError(
+        f"{engine} is not usable ({type(error).__name__}: {error}); install it (README, Benchmarks) "
+        f"or skip it explicitly with {SKIP_ENV}={engine}"
+    ) from error
+
+
 def bench_engines(quick: bool) -> list[dict]:
     """Per-token time of xgrammar and llguidance against ours on the same walks, in one run.
 
@@ -493,7 +525,7 @@ def bench_engines(quick: bool) -> list[dict]:
         engines["xgrammar"] = (xgr_run, xgr_block, compile_s)
     except Exception as e:
         xgr = None
-        notes.append(dict(benchmark="xgrammar", metric="unavailable", value=None, unit=str(e)[:80]))
+        _missing("xgrammar", e, notes)
     try:
         import llguidance
         import llguidance.numpy as lgnp
@@ -542,7 +574,7 @@ def bench_engines(quick: bool) -> list[dict]:
 
         engines["llguidance"] = (llg_run, llg_block, compile_s)
     except Exception as e:
-        notes.append(dict(benchmark="llguidance", metric="unavailable", value=None, unit=str(e)[:80]))
+        _missing("llguidance", e, notes)
 
     n_tokens = sum(len(q) - 1 for q in timed)
     rows: list[dict] = []

@@ -1,4 +1,5 @@
-"""Evaluation time for a folder of synthetic scene pairs (goal: 1 000 pairs in under a minute).
+"""Evaluation time for a folder of synthetic scene pairs (goal: 1 000 pairs in under a minute), and
+for one huge scene pair (goal: 10^5 entities in under 30 s, issue 14: matching is sparse there).
 
 Scenes are generated deterministically into a temporary ASE-style folder: a few rectangular rooms
 of walls with doors and windows, and boxes; each prediction is a perturbed copy (coordinates
@@ -131,7 +132,118 @@ def _write(root: Path, n: int) -> tuple[Path, Path]:
     return pred_root, gt_root
 
 
+BIG_GOAL_S = 30.0
+
+
+def _building(lang, rng: random.Random, entities: int) -> list[Entity]:
+    """One huge scene: square rooms on a grid, each with 4 walls, a door, a window and 4 boxes."""
+    out: list[Entity] = []
+    side = 3.5
+    k = 0
+    while len(out) < entities:
+        x0, y0 = (k % 200) * side, (k // 200) * side
+        c = [(x0, y0), (x0 + side, y0), (x0 + side, y0 + side), (x0, y0 + side)]
+        for j in range(4):
+            (ax, ay), (bx, by) = c[j], c[(j + 1) % 4]
+            out.append(
+                Entity.make(
+                    lang,
+                    "make_wall",
+                    id=4 * k + j,
+                    a_x=ax,
+                    a_y=ay,
+                    a_z=0.0,
+                    b_x=bx,
+                    b_y=by,
+                    b_z=0.0,
+                    height=2.7,
+                    thickness=0.0,
+                )
+            )
+        common = dict(wall1_id=-1, position_y=y0, width=0.9)
+        out.append(
+            Entity.make(
+                lang,
+                "make_door",
+                id=1000 + k,
+                wall0_id=4 * k,
+                position_x=x0 + 1.0,
+                position_z=1.0,
+                height=2.0,
+                **common,
+            )
+        )
+        out.append(
+            Entity.make(
+                lang,
+                "make_window",
+                id=2000 + k,
+                wall0_id=4 * k,
+                position_x=x0 + 2.5,
+                position_z=1.5,
+                height=1.0,
+                **common,
+            )
+        )
+        for b in range(4):
+            sx, sy, sz = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.5)
+            out.append(
+                Entity.make(
+                    lang,
+                    "make_bbox",
+                    id=3000 + 4 * k + b,
+                    **{"class": rng.choice(CLASSES)},
+                    position_x=x0 + 0.6 + 0.8 * b,
+                    position_y=y0 + rng.uniform(0.7, side - 0.7),
+                    position_z=sz / 2,
+                    angle_z=rng.uniform(-3.14, 3.14),
+                    scale_x=sx,
+                    scale_y=sy,
+                    scale_z=sz,
+                )
+            )
+        k += 1
+    return out
+
+
+def run_big(quick: bool) -> list[dict]:
+    """One scene pair of 10^5 entities (both sides together; 10^4 with --quick) against the goal."""
+    from sslang.metrics import evaluate, evaluate_scene
+
+    lang = load_language()
+    rng = random.Random(5)
+    n = 5_300 if quick else 53_000
+    gt = _building(lang, rng, n)
+    pred = _perturb(gt, rng)
+    t0 = time.perf_counter()
+    s = evaluate([evaluate_scene(pred, gt)]).summary()
+    t = time.perf_counter() - t0
+    name = f"eval one scene pair of {len(gt) + len(pred):,} entities"
+    return [
+        {
+            "benchmark": name,
+            "metric": "wall time",
+            "value": t,
+            "unit": "s",
+            "baseline": BIG_GOAL_S,
+            "ratio": t / BIG_GOAL_S,
+        },
+        {
+            "benchmark": name,
+            "metric": "layout F1 @ 5 cm (sanity)",
+            "value": s["layout"]["mean"]["f1"][4],
+            "unit": "",
+            "baseline": None,
+            "ratio": None,
+        },
+    ]
+
+
 def run(quick: bool) -> list[dict]:
+    return _run_pairs(quick) + run_big(quick)
+
+
+def _run_pairs(quick: bool) -> list[dict]:
     n = 100 if quick else 1000
     with tempfile.TemporaryDirectory() as tmp:
         pred, gt = _write(Path(tmp), n)

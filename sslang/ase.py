@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import SslangError
-from .language import load_language
+from .language import load_language, pragmas_trusted, read_scene_file
+from .output import write_atomic
 from .trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -109,18 +109,6 @@ class AseFolder:
     scene: Scene | None
     points: PointCloud | None
     trajectory: Trajectory | None
-
-
-def write_atomic(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename: readers never see half a file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    return path
 
 
 # -- points ----------------------------------------------------------------------
@@ -329,11 +317,12 @@ def load_scene_folder(
     if not path.is_dir():
         raise SslangError(f"{path}: not a folder")
     if language is None:
-        language = load_language(_manifest_extensions(path))
+        # The manifest is data: the .lark files it names load, their Python runs only on the user's word.
+        language = load_language(_manifest_extensions(path), trusted=None if pragmas_trusted() else ())
     lang_file, pts_file, traj_file = path / LANGUAGE_FILE, path / POINTS_FILE, path / TRAJECTORY_FILE
     if not pts_file.exists() and (path / "semidense_points.csv").exists():
         pts_file = path / "semidense_points.csv"
-    scene = language.read_file(lang_file, lenient=lenient) if lang_file.exists() else None
+    scene = read_scene_file(lang_file, language, lenient=lenient) if lang_file.exists() else None
     points = read_points(pts_file, confidence=confidence) if pts_file.exists() else None
     traj = read_trajectory(traj_file) if traj_file.exists() else None
     if scene is None and points is None and traj is None:

@@ -22,18 +22,29 @@ register that keeps commands in the tokenizer's emission order (native:
 ``language.order``; ase: walls, doors, windows, bboxes, extensions), so that
 ``tokenize(detokenize(t)) == t`` in the native profile; the "has one" flags say
 whether a command whose reference may not be empty (a door's ``wall0_id``) can
-start. Both are folded into the state id, so they cost nothing per step. Many
+start (only those a command that may still start needs are kept, and the states
+are bounded by ``max_states``: see :class:`Automaton`). Both are folded into the
+state id, so they cost nothing per step. Many
 states share a slot (all ase commands share the COMMAND slot; each native
 command token has its own), and ``slot[state]`` maps each state to exactly one
 slot: the slot input the decoder is fed is the automaton state, mapped.
 
-Two things are kept per sequence beside the state: the remaining length budget
-(a command may start only if it can finish, with STOP, within the cap), and in
-the native profile the number of entities of each referenced command emitted so
-far (a reference is an ordinal < that count, or NONE where declared). The mask
-row of a sequence is ``row_index[state, remaining] + counts[ref_column[state]]``:
-budget-dependent rows differ only where a command or PART may start, and a
-reference state picks the window row of its count.
+Three things are kept per sequence beside the state: the remaining length budget
+(a command may start only if it can finish, with STOP, within the cap; it stays
+put once the sequence is finished), in the native profile the number of entities
+of each referenced command emitted so far (a reference is an ordinal < that
+count, or NONE where declared), and the origin the scene will be detokenized
+with (a coordinate token is allowed only where its shifted value is inside the
+declared range: each coordinate class reads its row from a per-sequence
+register). The mask row of a sequence is
+``row_index[state, remaining] + counts[ref_column[state]]``: budget-dependent rows
+differ only where a command or PART may start, and a reference state picks the
+window row of its count.
+
+The per-step API is :class:`BatchState` (``start``, ``apply``, ``validate``,
+``advance``, ``slots``, ``reset``, ``reorder``); :class:`Cursor` is one sequence
+in Python scalars. A sequence can start from a prefix (a partial scene, or
+tokens), checked against the grammar, the cap and the origin.
 
 >>> from sslang import load_language
 >>> lang = load_language()
@@ -54,14 +65,28 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import TokenizeError
-from .tokenizer import Field, Tokenizer
-from .values import Ref
+from .errors import SslangError, TokenizeError
+from .scene import Scene
+from .tokenizer import Field, Tokenizer, TokenSequence
+from .values import Integer, Real, Ref
 
 if TYPE_CHECKING:
     from .language import Language
 
-__all__ = ["Automaton", "BatchState", "Cursor", "StateInfo", "build_automaton"]
+__all__ = ["MAX_STATES", "Automaton", "BatchState", "Cursor", "DecodeError", "Prefix", "StateInfo", "build_automaton"]
+
+#: The default bound on the automaton's states (its step tables take ~150 KB per state at a 2k vocabulary).
+MAX_STATES = 1024
+
+#: A sequence to start from: a partial scene, a TokenSequence (both completed: their STOP is dropped),
+#: or token ids from START (taken as they are; a STOP in them finishes the sequence).
+Prefix = Scene | TokenSequence | Sequence[int] | np.ndarray
+
+
+class DecodeError(SslangError):
+    """Decoding cannot go on: a row's logits leave no legal token, a prefix or an origin does not fit,
+    or the automaton of a language would exceed its size bound. The message names the row and state."""
+
 
 # State kinds.
 INIT, START, PART, COMMAND, FIELD, STOP, PAD, REJECT = (
@@ -91,22 +116,30 @@ class StateInfo:
 
 
 def build_automaton(
-    language: Language, profile: str = "native", *, ordered: bool = True, **options: object
+    language: Language,
+    profile: str = "native",
+    *,
+    ordered: bool = True,
+    max_states: int = MAX_STATES,
+    **options: object,
 ) -> Automaton:
     """The automaton of ``language.tokenizer(profile, **options)``, cached by the language hash.
 
     ``ordered`` (default True) keeps commands in the tokenizer's emission order; with False any
     command may follow any other (sequences then still parse, but need not be canonical).
+    ``max_states`` bounds the automaton (see :class:`Automaton`); a language that needs more is a
+    :class:`DecodeError` saying why.
 
     >>> from sslang import load_language
     >>> a = build_automaton(load_language(), "ase")
     >>> a is build_automaton(load_language(), "ase"), a.vocab_size, a.tokenizer.profile
     (True, 646, 'ase')
     """
-    key = (language.hash, profile, ordered, tuple(sorted((k, repr(v)) for k, v in options.items())))
+    key = (language.hash, profile, ordered, max_states, tuple(sorted((k, repr(v)) for k, v in options.items())))
     found = _CACHE.get(key)
     if found is None:
-        found = _CACHE[key] = Automaton(language.tokenizer(profile, **options), ordered=ordered)
+        tok = language.tokenizer(profile, **options)
+        found = _CACHE[key] = Automaton(tok, ordered=ordered, max_states=max_states)
     return found
 
 
@@ -118,6 +151,14 @@ class Automaton:
 
     Prefer :func:`build_automaton` (cached). Attributes are read-only numpy arrays.
 
+    Size: a state carries which of the commands others must reference (``required``) have an
+    entity so far, pruned to those a command that may still start needs. In the worst case each
+    such command doubles the states; past ``max_states`` the build stops with a
+    :class:`DecodeError` naming them (raise the bound, or declare some references optional).
+    A command with a field no token of the profile can decode to an accepted value (a profile's
+    ``ranges`` that miss the declared range) cannot start; :attr:`undecodable` says why, and so
+    does :meth:`explain`.
+
     >>> from sslang import load_language
     >>> auto = Automaton(load_language().tokenizer("native"))
     >>> states = auto.trace([1, 3])          # START STOP: the empty scene
@@ -125,8 +166,9 @@ class Automaton:
     ([1, 3], 'stop')
     """
 
-    def __init__(self, tokenizer: Tokenizer, *, ordered: bool = True):
+    def __init__(self, tokenizer: Tokenizer, *, ordered: bool = True, max_states: int = MAX_STATES):
         tok = self.tokenizer = tokenizer
+        self.max_states = max_states
         self.language = tokenizer.language
         self.ordered = ordered
         self.vocab_size = tok.vocab_size
@@ -134,8 +176,19 @@ class Automaton:
         self._names = _token_names(tok)
         cmds = tok.commands
         rank = {c: i for i, c in enumerate(cmds)}
-        spans = _SpanFinder(tok)
+        spans = self._span_finder = _SpanFinder(tok)
         self.spans = {c: tuple(spans(f) for f in tok.fields[c]) for c in cmds}
+        #: Commands that cannot start because a field has no decodable value, with the reason.
+        self.undecodable: dict[str, str] = {
+            c: next(
+                f"{f.command}.{f.key}: no token of the {tok.profile} profile decodes to "
+                + (f.param.type.describe() if f.param is not None else f.kind)
+                for f, (a, b) in zip(tok.fields[c], self.spans[c], strict=True)
+                if a >= b
+            )
+            for c in cmds
+            if any(a >= b for a, b in self.spans[c])
+        }
         # Commands whose reference may not be empty need an entity of the target first (flags), and
         # tokenized references need the count of their target (registers, one column per target).
         self.required = {
@@ -148,6 +201,16 @@ class Automaton:
         }
         flagged = [c for c in cmds if any(c in r for r in self.required.values())]
         self._flag_bit = {c: 1 << i for i, c in enumerate(flagged)}
+        # Once d is the last command, only the flags of targets some command that may still start
+        # needs are kept (in order, those at d's rank or later): states that differ in the rest merge.
+        self._keep = {
+            d: sum(
+                b
+                for t, b in self._flag_bit.items()
+                if any(t in self.required[e] for e in cmds if not ordered or rank[e] >= rank[d])
+            )
+            for d in cmds
+        }
         self.counted = tuple(dict.fromkeys(f.target for c in cmds for f in tok.fields[c] if f.kind == "ref"))
         self._column = {c: i for i, c in enumerate(self.counted)}
         self._build(cmds, rank)
@@ -164,6 +227,8 @@ class Automaton:
         def sid(key: tuple[str, str, int, int]) -> int:
             found = ids.get(key)
             if found is None:
+                if len(keys) >= self.max_states:
+                    self._too_many_states()
                 found = ids[key] = len(keys)
                 keys.append(key)
                 edges.append([])
@@ -189,10 +254,11 @@ class Automaton:
                 for d in cmds:
                     if self.ordered and c and rank[d] < rank[c]:
                         continue
-                    if not self.required[d] <= have or any(a >= b for a, b in self.spans[d]):
+                    if not self.required[d] <= have or d in self.undecodable:
                         continue  # a reference could name nothing, or a field has no decodable value
                     t = tok.command_token[d]
-                    out.append((t, t + 1, sid((COMMAND, d, -1, flags | self._flag_bit.get(d, 0)))))
+                    kept = (flags | self._flag_bit.get(d, 0)) & self._keep[d]
+                    out.append((t, t + 1, sid((COMMAND, d, -1, kept))))
             else:  # COMMAND or FIELD: the next token fills field k + 1, or the entity is complete
                 fields = tok.fields[c]
                 if k + 1 >= len(fields):
@@ -201,6 +267,8 @@ class Automaton:
                     f = fields[k + 1]
                     nxt = sid((FIELD, c, k + 1, flags))
                     lo, hi = self.spans[c][k + 1]
+                    if _on_axis(f):  # any origin's span lies in the field's tokens; the mask rows narrow it
+                        lo, hi = f.first_token, f.first_token + f.size
                     out.append((lo, hi, nxt))
                     if f.none_token is not None:
                         out.append((f.none_token, f.none_token + 1, nxt))
@@ -246,6 +314,15 @@ class Automaton:
         self.done = _readonly(done)
         self._build_rows(edges, dist)
 
+    def _too_many_states(self) -> None:
+        flagged = ", ".join(self._flag_bit) or "none"
+        raise DecodeError(
+            f"the decoding automaton of the {self.tokenizer.profile} profile needs more than {self.max_states} "
+            f"states: it tracks which of the {len(self._flag_bit)} commands other commands must reference "
+            f"({flagged}) have an entity yet, and each can double the states. Declare some of those references "
+            "optional (a none value), or raise max_states (the step tables take ~150 KB per state)"
+        )
+
     def _slot_of(self, info: StateInfo) -> int:
         tok = self.tokenizer
         if info.kind == FIELD:
@@ -273,6 +350,9 @@ class Automaton:
                 pending_windows.append((s, key, -1 if f.target == info.command else 0))
                 ref_column[s] = self._column[f.target]
                 continue
+            if f is not None and _on_axis(f):  # the static (origin 0) span, not every token of the field
+                lo, hi = self.spans[f.command][tok.fields[f.command].index(f)]
+                es = [(lo, hi, t) for _, _, t in es]
             # A token is allowed when the scene can still finish after it: 1 + dist(next) <= remaining.
             by_threshold: dict[int, list[tuple[int, int]]] = {}
             for lo, hi, t in es:
@@ -284,6 +364,26 @@ class Automaton:
             for thr in sorted(by_threshold):
                 spans = sorted(spans + by_threshold[thr])
                 steps.append((s, thr, keys.setdefault(tuple(spans), len(keys))))
+        # Coordinate fields: their spans move with the origin, so the batched step reads their row
+        # from a register per class (see _Fused); the static row here is that of origin 0.
+        axis_column = np.full(n, -1, dtype=np.int32)
+        classes: dict[tuple, int] = {}
+        axis_fields: list[Field] = []
+        axis_rows: list[int] = []
+        for s, info in enumerate(self.states):
+            f = info.expects
+            if f is not None and _on_axis(f):
+                key = _SpanFinder.key(f)
+                if key not in classes:
+                    classes[key] = len(axis_fields)
+                    axis_fields.append(f)
+                    lo, hi = self.spans[f.command][tok.fields[f.command].index(f)]
+                    axis_rows.append(keys.setdefault(((lo, hi),), len(keys)))
+                axis_column[s] = classes[key]
+        self.axis_column = _readonly(axis_column)
+        #: One field per class of origin-dependent (coordinate) fields, and each class's static row.
+        self.axis_fields: tuple[Field, ...] = tuple(axis_fields)
+        self.axis_rows = _readonly(np.array(axis_rows, dtype=np.int64))
         width = 1 + max((thr for _, thr, _ in steps), default=0)
         small = np.zeros((n, width), dtype=np.int32)
         for s, thr, row in steps:
@@ -329,6 +429,7 @@ class Automaton:
         self.forced = _readonly(forced)
         self._tables: dict[tuple, _Tables] = {}
         self._lists: tuple | None = None
+        self._done_list: list[bool] = self.done.tolist()
         self._fused_tables: _Fused | None = None
 
     def _scalar_tables(self) -> tuple:
@@ -358,7 +459,7 @@ class Automaton:
         return self.states[int(state)]
 
     def allowed_tokens(self, state: int) -> np.ndarray:
-        """Token ids the grammar allows in ``state`` (no budget, no reference window), from the bitmask."""
+        """Token ids ``state`` accepts at all (no budget, no reference window, any origin), from the bitmask."""
         bits = np.unpackbits(self.allowed[int(state)], bitorder="little")[: self.vocab_size]
         return np.flatnonzero(bits)
 
@@ -434,6 +535,7 @@ class Automaton:
             what = f.param.type.describe() if f.param is not None else f.kind
             none = f" or NONE ({f.none_token})" if f.none_token is not None else ""
             expect = f"parameter {f.key} of {f.command} expects {what} (tokens [{lo}, {hi}){none})"
+            allowed = lo <= token < hi or token == f.none_token
             if not allowed:
                 return f"{expect}; got {got}"
             if f.kind == "ref" and token != f.none_token:
@@ -451,7 +553,10 @@ class Automaton:
                 why = self._why_not_command(info, d)
                 if why:
                     return f"after PART: {why}"
-                need = 1 + int(self.dist[self.next_state[state, token]])
+                nxt = int(self.next_state[state, token])
+                if nxt == self.reject:
+                    return f"after PART: {d} cannot start here"
+                need = 1 + int(self.dist[nxt])
                 if remaining is not None and need > remaining:
                     return f"after PART: {d} needs {need} tokens with STOP{budget}"
                 return f"after PART: {d} is allowed"
@@ -468,6 +573,8 @@ class Automaton:
 
     def _why_not_command(self, info: StateInfo, d: str) -> str:
         tok = self.tokenizer
+        if d in self.undecodable:
+            return f"{d} can never be decoded in this profile: {self.undecodable[d]}"
         order = list(tok.commands)
         if self.ordered and info.command and order.index(d) < order.index(info.command):
             return (
@@ -512,27 +619,130 @@ class Automaton:
         *,
         backend: str = "torch",
         device: object = None,
+        origin: Sequence[float] | Sequence[Sequence[float] | None] | None = None,
+        prefix: Prefix | Sequence[Prefix | None] | None = None,
     ) -> BatchState:
-        """A batch of sequences just after START, each with a cap (total tokens including START and STOP).
+        """A batch of sequences just after START (or after a prefix), each with a cap (total tokens
+        including START and STOP).
 
-        ``backend`` is "torch" (tables on ``device``) or "numpy".
+        ``backend`` is "torch" (tables on ``device``) or "numpy". ``origin`` (one (x, y, z), or one per
+        sequence, None for none) is what the scene will be detokenized with: a coordinate token is then
+        allowed only where its value, shifted by the origin, is inside the declared range. ``prefix``
+        (one for all, or one per sequence) is what each sequence starts with: a partial Scene (say, its
+        known walls), a TokenSequence, or token ids from START; it is checked against the grammar, the
+        cap and the origin (:class:`DecodeError` naming the position), and the rest is decoded after it.
+        See :meth:`BatchState.reset` for the per-row forms.
 
         >>> from sslang import load_language
         >>> auto = build_automaton(load_language())
         >>> b = auto.start(3, max_length=[2, 100, 2048], backend="numpy")
         >>> b.mask()[:, auto.tokenizer.part].tolist(), b.slots.tolist()
         ([False, True, True], [1, 1, 1])
+        >>> b = auto.start(1, 40, backend="numpy", prefix=[1, 2, 5])  # START PART make_wall
+        >>> auto.describe(int(b.state[0])), int(b.remaining[0])
+        ('state 6: make_wall, next make_wall.a_x', 37)
         """
-        caps = np.broadcast_to(np.asarray(self.max_length if max_length is None else max_length), (batch_size,))
-        if caps.min(initial=2) < 2 or caps.max(initial=2) > self.max_length:
-            raise ValueError(
-                f"max_length must be in [2, {self.max_length}] (START and STOP), got {caps.min()}..{caps.max()}"
-            )
-        t = self.tables(backend, device)
-        state = np.full(batch_size, self.start_state, dtype=np.int64)
-        remaining = caps.astype(np.int64) - 1
-        counts = np.zeros((batch_size, len(self.counted) + 1), dtype=np.int64) if self.counted else None
-        return BatchState(t, state, remaining, counts)
+        batch = BatchState(self.tables(backend, device), batch_size)
+        batch.reset(np.arange(batch_size), max_length=max_length, origin=origin, prefix=prefix)
+        return batch
+
+    # -- origins and prefixes (off the hot path) ----------------------------------
+    def value_span(self, axis_class: int, origin: Sequence[float] | None) -> tuple[int, int]:
+        """The tokens [lo, hi) of coordinate class ``axis_class`` (see :attr:`axis_fields`) whose value,
+        shifted by ``origin``, the declaration accepts.
+
+        >>> from sslang import load_language
+        >>> auto = build_automaton(load_language())
+        >>> j = next(j for j, f in enumerate(auto.axis_fields) if f.param.type.axis == "x")
+        >>> lo, hi = auto.value_span(j, (0.05, 0.0, 0.0))
+        >>> auto.tokenizer.decode_value(auto.axis_fields[j], hi - 1, (0.05, 0.0, 0.0))
+        50.0
+        """
+        return self._span_finder(self.axis_fields[axis_class], origin)
+
+    def origin_spans(self, origin: Sequence[float] | None) -> list[tuple[int, int]]:
+        """:meth:`value_span` of every coordinate class; :class:`DecodeError` when one is empty."""
+        if origin is None:
+            return [self._span_finder(f) for f in self.axis_fields]
+        o = tuple(float(v) for v in origin)
+        if len(o) != 3 or not all(np.isfinite(o)):
+            raise DecodeError(f"an origin is three finite numbers (x, y, z), got {tuple(origin)}")
+        out = []
+        for f in self.axis_fields:
+            lo, hi = self._span_finder(f, o)
+            if lo >= hi:
+                what = f.param.type.describe() if f.param is not None else f.kind
+                raise DecodeError(
+                    f"origin {o}: no {f.command}.{f.key} token decodes to {what} once shifted by it "
+                    f"(the {self.tokenizer.profile} profile's values are relative to the origin)"
+                )
+            out.append((lo, hi))
+        return out
+
+    def prefix_tokens(self, prefix: Prefix, origin: Sequence[float] | None = None) -> list[int]:
+        """A prefix as token ids from START: a Scene is tokenized with ``origin`` (0 when None) and, like a
+        TokenSequence, loses its STOP, so decoding goes on after it; token ids are taken as they are."""
+        if isinstance(prefix, Scene):
+            prefix = self.tokenizer.tokenize(prefix, (0.0, 0.0, 0.0) if origin is None else origin)
+        if isinstance(prefix, TokenSequence):
+            toks = [int(t) for t in prefix.tokens]
+            return toks[:-1] if toks and toks[-1] == self.tokenizer.stop else toks
+        return [int(t) for t in (prefix.tolist() if hasattr(prefix, "tolist") else prefix)]  # type: ignore[union-attr]
+
+    def prefix_rows(
+        self,
+        prefix: Prefix | Sequence[Prefix | None] | None,
+        n: int,
+        origins: Sequence[Sequence[float] | None] | None = None,
+        caps: Sequence[int] | np.ndarray | None = None,
+    ) -> list[list[int] | None]:
+        """A ``prefix`` argument (one for all rows, or one per row; see :meth:`BatchState.reset`) as token
+        ids per row (None: none), each checked with :meth:`prefix_state` against its cap and origin."""
+        origins = [None] * n if origins is None else list(origins)
+        out: list[list[int] | None] = []
+        for b, p in enumerate(_per_row_prefixes(prefix, n, self.tokenizer.pad)):
+            if p is None:
+                out.append(None)
+                continue
+            toks = self.prefix_tokens(p, origins[b])
+            self.prefix_state(toks, None if caps is None else int(caps[b]), origins[b])
+            out.append(toks)
+        return out
+
+    def prefix_state(
+        self, tokens: Sequence[int], max_length: int | None = None, origin: Sequence[float] | None = None
+    ) -> tuple[int, int, list[int]]:
+        """(state, remaining budget, counts) after ``tokens`` (from START), checked against the grammar,
+        the cap and the origin; :class:`DecodeError` naming the first bad position."""
+        cap = self.max_length if max_length is None else int(max_length)
+        tok = self.tokenizer
+        if not len(tokens) or tokens[0] != tok.start:
+            raise DecodeError(f"a prefix starts with START ({tok.start}), got {list(tokens[:1]) or 'nothing'}")
+        if len(tokens) > cap:
+            raise DecodeError(f"the prefix has {len(tokens)} tokens; the cap is {cap}")
+        nxt, ok, rows, ref, inc = self._scalar_tables()
+        spans = self.origin_spans(origin) if origin is not None else None
+        state, remaining, counts = self.init, cap, [0] * (len(self.counted) + 1)
+        for i, t in enumerate(tokens):
+            t = int(t)
+            j = int(self.axis_column[state])
+            if spans is not None and j >= 0:
+                lo, hi = spans[j]
+                if not lo <= t < hi:
+                    f = self.info(state).expects
+                    what = f.param.type.describe() if f is not None and f.param is not None else "its range"
+                    raise DecodeError(
+                        f"prefix position {i}: {f.command}.{f.key} token {t} is outside {what} once shifted by "  # type: ignore[union-attr]
+                        f"the origin {tuple(origin)} (tokens [{lo}, {hi}))"  # type: ignore[arg-type]
+                    )
+            elif not (0 <= t < self.vocab_size and ok[rows[state][max(remaining, 0)] + counts[ref[state]]][t]):
+                raise DecodeError(f"prefix position {i}: {self.explain(state, t, max(remaining, 0), counts)}")
+            if not self.done[state]:
+                remaining -= 1
+            state = nxt[state][t]
+            if inc[state] >= 0:
+                counts[inc[state]] += 1
+        return state, remaining, counts
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -551,68 +761,108 @@ def _token_names(tok: Tokenizer) -> list[str]:
     return names
 
 
+def _on_axis(f: Field) -> bool:
+    """Whether a field's decoded value is shifted by the origin (a coordinate on an axis)."""
+    return f.kind == "real" and f.param is not None and bool(getattr(f.param.type, "axis", ""))
+
+
 class _SpanFinder:
     """The value tokens of a field that decode to a value its declaration accepts, as [lo, hi).
 
-    The tokenizer's own decoder (``decode_value``) and the declaration's range are the judge: a
-    field's span can be wider than what its declaration accepts when a profile's ranges are
-    configured wider than the declared ones. Decoding is monotone, so the valid set is an interval
-    found by bisection; spans are memoized per value type.
+    The tokenizer's own decoder (``decode_value``, shifted by the origin as ``detokenize`` does) and
+    the declaration's check are the judge: a field's tokens can reach past what its declaration
+    accepts when a profile's ranges are wider than the declared ones, or once an origin shifts
+    them. Numbers decode monotonically, so the accepted set is an interval: its ends are found by
+    bisection on "below the minimum" and "above the maximum" (wherever it lies inside the tokens),
+    then checked; other kinds are scanned. Spans are memoized per value type and origin.
     """
 
     def __init__(self, tok: Tokenizer):
         self.tok = tok
         self.memo: dict[tuple, tuple[int, int]] = {}
 
-    def __call__(self, f: Field) -> tuple[int, int]:
+    @staticmethod
+    def key(f: Field) -> tuple:
+        return (f.param.type if f.param is not None else None, f.kind, f.first_token, f.size)
+
+    def __call__(self, f: Field, origin: Sequence[float] | None = None) -> tuple[int, int]:
         if f.kind == "ref":
             return (f.first_token, f.first_token + f.size)
-        key = (f.param.type if f.param is not None else None, f.kind, f.first_token, f.size)
-        if key not in self.memo:
-            self.memo[key] = self._find(f)
-        return self.memo[key]
+        shift = None
+        if origin is not None and _on_axis(f):
+            shift = float(origin["xyz".index(f.param.type.axis)])  # type: ignore[union-attr]
+        key = (*self.key(f), shift or 0.0)
+        found = self.memo.get(key)
+        if found is None:
+            if len(self.memo) > 1 << 16:  # one entry per (type, origin coordinate) met: bounded
+                self.memo.clear()
+            o = None if not shift else tuple(shift if a == f.param.type.axis else 0.0 for a in "xyz")  # type: ignore[union-attr]
+            found = self.memo[key] = self._find(f, o)
+        return found
 
-    def ok(self, f: Field, b: int) -> bool:
-        t = f.param.type  # type: ignore[union-attr]
+    def _value(self, f: Field, b: int, origin: tuple[float, ...] | None) -> object:
         try:
-            v = self.tok.decode_value(f, f.first_token + b)
+            if origin is None:
+                return self.tok.decode_value(f, f.first_token + b)
+            return self.tok.decode_value(f, f.first_token + b, origin)  # type: ignore[call-arg]
         except (TokenizeError, IndexError, ValueError):
-            return False
-        return t.check(v) == ""
+            return None
 
-    def _find(self, f: Field) -> tuple[int, int]:
-        n = f.size
-        first, last = self.ok(f, 0), self.ok(f, n - 1)
-        if first and last:
-            return (f.first_token, f.first_token + n)
-        inside = 0 if first else n - 1 if last else next((b for b in (n // 2, n // 4, 3 * n // 4) if self.ok(f, b)), -1)
-        if inside < 0:
+    def _ok(self, f: Field, b: int, origin: tuple[float, ...] | None) -> bool:
+        v = self._value(f, b, origin)
+        return v is not None and f.param.type.check(v) == ""  # type: ignore[union-attr]
+
+    def _find(self, f: Field, origin: tuple[float, ...] | None) -> tuple[int, int]:
+        n, t = f.size, f.param.type  # type: ignore[union-attr]
+        if isinstance(t, Real | Integer) and n > 0:
+            lo_v, hi_v = float(t.min), float(t.max)
+
+            def below(b: int) -> bool:
+                v = self._value(f, b, origin)
+                return v is None or float(v) < lo_v  # type: ignore[arg-type]
+
+            def above(b: int) -> bool:
+                v = self._value(f, b, origin)
+                return v is None or float(v) > hi_v  # type: ignore[arg-type]
+
+            a, b = 0, n  # the first token not below the minimum
+            while a < b:
+                m = (a + b) // 2
+                a, b = (m + 1, b) if below(m) else (a, m)
+            lo = a
+            a, b = lo - 1, n - 1  # the last token not above the maximum
+            while a < b:
+                m = (a + b + 1) // 2
+                a, b = (m, b) if not above(m) else (a, m - 1)
+            hi = a
+            if lo > hi:
+                return (f.first_token, f.first_token)
+            if self._ok(f, lo, origin) and self._ok(f, hi, origin):
+                return (f.first_token + lo, f.first_token + hi + 1)
+        good = [b for b in range(n) if self._ok(f, b, origin)]
+        if not good:
             return (f.first_token, f.first_token)
-        a, b = 0, inside  # smallest valid in [a, b]
-        while a < b:
-            m = (a + b) // 2
-            a, b = (a, m) if self.ok(f, m) else (m + 1, b)
-        lo_b = a
-        a, b = inside, n - 1  # largest valid in [a, b]
-        while a < b:
-            m = (a + b + 1) // 2
-            a, b = (m, b) if self.ok(f, m) else (a, m - 1)
-        hi_b = a
-        return (f.first_token + lo_b, f.first_token + hi_b + 1)
+        if len(good) != good[-1] - good[0] + 1:
+            raise DecodeError(f"{f.command}.{f.key}: the accepted values are not one run of tokens")
+        return (f.first_token + good[0], f.first_token + good[-1] + 1)
 
 
 class _Fused:
     """The step tables of :class:`BatchState`, flattened so that a step is a few whole-array calls.
 
-    Each sequence keeps a row of int64 registers, ``regs[b] = (key, rkey, cref, count_0, …, 0)``:
+    Each sequence keeps a row of int64 registers,
+    ``regs[b] = (key, rkey, cref, count_0, …, count_{C-1}, 0, axis_0, …, axis_{A-1})``:
 
     ``key``    ``state * (V + 2) + 1``: ``key + clip(token, -1, V)`` indexes :attr:`delta`; columns
                -1 and V (any token outside the vocabulary) lead to REJECT;
     ``rkey``   ``state * 2(L + 1) + (L + 1) + remaining`` indexes :attr:`row_index` (the budget
-               rows twice over, so a negative remaining past STOP reads a row of equal entries);
-    ``cref``   the flat index (into all registers) of the count the state's mask row adds: that of
-               its reference target, or the last register, always 0;
-    ``count_c`` the entities emitted of command ``Automaton.counted[c]``.
+               rows twice over, so a negative remaining after a rejected token reads a row of equal
+               entries); a finished sequence no longer spends its budget;
+    ``cref``   the flat index (into all registers) of the register the state's mask row adds: the
+               count of its reference target, its coordinate class's row, or the zero register;
+    ``count_c`` the entities emitted of command ``Automaton.counted[c]``;
+    ``axis_j`` the mask row of coordinate class ``Automaton.axis_fields[j]`` for this sequence's
+               origin (the static row, or one of the batch's own rows; the budget part is 0).
 
     The row of a sequence is ``row_index[rkey] + regs.flat[cref]``, and a step adds
     ``delta[key + token]`` (the change of every register for that transition) to its registers.
@@ -621,20 +871,28 @@ class _Fused:
     def __init__(self, a: Automaton):
         n, v, cap, k = a.n_states, a.vocab_size, a.max_length, len(a.counted)
         self.stride, self.width, self.offset = v + 2, 2 * (cap + 1), cap + 1
-        self.n_regs = 3 + k + 1
+        self.n_counts, self.n_axes = k, len(a.axis_fields)
+        self.zero = 3 + k
+        self.n_regs = 3 + k + 1 + self.n_axes
         states = np.arange(n, dtype=np.int64)
         self.key = states * self.stride + 1
         self.rkey = states * self.width + self.offset
-        self.cref = 3 + a.ref_column.astype(np.int64)  # the register index within a sequence's row
+        cref = 3 + a.ref_column.astype(np.int64)  # a count register, or the zero register
+        axis = a.axis_column >= 0
+        cref[axis] = self.zero + 1 + a.axis_column[axis]
+        self.cref = cref
         nxt = np.full((n, self.stride), a.reject, dtype=np.int64)
         nxt[:, 1 : v + 1] = a.next_state
+        spend = (~a.done).astype(np.int64)[:, None]  # a finished sequence keeps its budget
         delta = np.zeros((n, self.stride, self.n_regs), dtype=np.int64)
         delta[..., 0] = self.key[nxt] - self.key[:, None]
-        delta[..., 1] = self.rkey[nxt] - self.rkey[:, None] - 1  # every step spends one token of the budget
+        delta[..., 1] = self.rkey[nxt] - self.rkey[:, None] - spend
         delta[..., 2] = self.cref[nxt] - self.cref[:, None]
         delta[..., 3 : 3 + k] = a.count_step[nxt, :k]
         self.delta = delta.reshape(n * self.stride, self.n_regs)
-        self.row_index = np.concatenate([a.row_index, a.row_index], axis=1).astype(np.int64).ravel()
+        rows = np.array(a.row_index, dtype=np.int64)
+        rows[axis] = 0
+        self.row_index = np.concatenate([rows, rows], axis=1).ravel()
 
 
 # The clip ufunc itself: np.clip adds a microsecond of argument checks per call.
@@ -701,12 +959,24 @@ class _Tables:
 
 
 class BatchState:
-    """The automaton state of a batch of sequences: state, remaining budget, reference counts.
+    """The automaton state of a batch of sequences: state, budget, reference counts, origins.
 
-    Every operation is a few whole-array calls into preallocated buffers (no Python loop over
+    The per-step API (a loop of your own; :func:`sslang.decoding.decode` is one)::
+
+        batch = auto.start(B, max_length=caps, device=dev, origin=origins, prefix=prefixes)
+        while not batch.finished.all():
+            logits = model(tokens, batch.slots)      # the slot of each token is the decoder's type input
+            masked = batch.apply(logits)             # raw logits, before temperature / top-k / top-p
+            batch.validate(masked)                   # optional: DecodeError if a row has no legal choice
+            nxt = pick(masked)                       # any sampler that only picks finite entries
+            batch.advance(nxt)                       # now batch.slots is the slot of nxt
+        batch.reset(rows, prefix=...)                # continuous batching: new sequences in those rows
+        batch.reorder(parents)                       # beam search: row b continues old row parents[b]
+
+    Every step operation is a few whole-array calls into preallocated buffers (no Python loop over
     sequences or tokens, no allocation, no host synchronisation), on the arrays' own backend and
-    device: ``advance`` is clip, add, gather, add; ``row`` is gather, shift, and, add (see
-    :class:`_Fused` for the registers).
+    device: ``advance`` is clip, add, gather, add; ``row`` is gather, gather, add (see
+    :class:`_Fused` for the registers). ``reset``, ``reorder`` and ``validate`` are off that path.
 
     >>> from sslang import load_language
     >>> auto = build_automaton(load_language())
@@ -715,26 +985,23 @@ class BatchState:
     >>> b.advance(np.array([2])); b.advance(np.array([6]))   # PART, then make_door: no wall yet
     >>> bool(b.rejected[0])
     True
+    >>> b.reset([0], prefix=[1, 2, 5]); bool(b.rejected[0]), b.slots.tolist()   # START PART make_wall
+    (False, [4])
     """
 
-    def __init__(self, tables: _Tables, state: Any, remaining: Any, counts: Any):
+    def __init__(self, tables: _Tables, batch_size: int):
+        """An empty batch (every row in INIT); use :meth:`Automaton.start`."""
         self.tables = tables
         f = tables.fused
-        state, remaining = np.asarray(state, dtype=np.int64), np.asarray(remaining, dtype=np.int64)
-        n, k = len(state), len(tables.automaton.counted)
-        regs = np.zeros((n, f.n_regs), dtype=np.int64)
-        regs[:, 0], regs[:, 1] = f.key[state], f.rkey[state] + remaining
-        regs[:, 2] = np.arange(n) * f.n_regs + f.cref[state]
-        if counts is not None:
-            regs[:, 3 : 3 + k] = np.asarray(counts)[:, :k]
+        n = int(batch_size)
         v = tables.automaton.vocab_size
         if tables.torch is not None:
             torch, dev = tables.torch, tables.device
-            self._regs = tables.asarray(regs)
+            self._regs = torch.zeros((n, f.n_regs), dtype=torch.int64, device=dev)
             self._step = torch.empty_like(self._regs)
             self._idx, self._row = (torch.empty(n, dtype=torch.int64, device=dev) for _ in range(2))
         else:
-            self._regs = regs
+            self._regs = np.zeros((n, f.n_regs), dtype=np.int64)
             self._step = np.empty_like(self._regs)
             self._idx, self._row = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
             self._lo, self._hi = np.full(n, -1, dtype=np.int64), np.full(n, v, dtype=np.int64)
@@ -742,7 +1009,17 @@ class BatchState:
         self._flat = self._regs.reshape(-1)
         self._key, self._rkey, self._cref = self._regs[:, 0], self._regs[:, 1], self._regs[:, 2]
         self._row_valid = False
-        self._buffer: Any = None
+        self._buffer: Any = None  # apply's result, when no ``out`` is given
+        self._gathered: Any = None  # apply's gathered bias rows
+        # The mask tables: the automaton's, or the batch's own copy with one row per sequence and
+        # coordinate class after them (made when an origin moves a span; see _own_rows).
+        self._bias, self._allowed, self._forced = tables.bias_rows, tables.allowed_rows, tables.forced
+        self._cast: dict[str, Any] = {}
+        self._own = False
+        self._base = len(tables.automaton.rows)
+        self._caps = np.full(n, tables.automaton.max_length, dtype=np.int64)
+        self._origins: list[tuple[float, ...] | None] = [None] * n
+        self._spans: list[list[tuple[int, int]] | None] = [None] * n
 
     def __len__(self) -> int:
         return len(self._key)
@@ -759,17 +1036,27 @@ class BatchState:
 
     @property
     def remaining(self) -> Any:
-        """Tokens left in each sequence's budget ([B]; negative past STOP)."""
+        """Tokens left in each sequence's budget ([B]; kept as it was at STOP once finished)."""
         f = self.tables.fused
         return self._rkey - self.state * f.width - f.offset
 
     @property
     def counts(self) -> Any:
         """Entities emitted per :attr:`Automaton.counted` command, and a last column of zeros ([B, C + 1])."""
-        return self._regs[:, 3:]
+        return self._regs[:, 3 : 4 + self.tables.fused.n_counts]
+
+    @property
+    def origins(self) -> list[tuple[float, ...] | None]:
+        """The origin of each sequence (None: none), as given to ``start`` or ``reset``."""
+        return list(self._origins)
+
+    @property
+    def caps(self) -> np.ndarray:
+        """The cap of each sequence (total tokens, START and STOP included)."""
+        return self._caps.copy()
 
     def row(self) -> Any:
-        """The mask row of each sequence (an index into ``automaton.rows``), valid until ``advance``."""
+        """The mask row of each sequence (an index into the mask tables), valid until the next step."""
         if not self._row_valid:
             t, out = self.tables, self._row
             if t.torch is not None:
@@ -783,41 +1070,103 @@ class BatchState:
 
     def mask(self) -> Any:
         """Allowed tokens per sequence, bool [B, V]."""
-        return self.tables.allowed_rows[self.row()]
+        return self._allowed[self.row()]
 
     def apply(self, logits: Any, out: Any = None) -> Any:
         """``logits`` [B, V] with -inf on every token not allowed (into ``out``, or a reused buffer).
 
-        Apply to raw logits, before temperature, top-k or top-p. Logits must be finite or -inf.
-        The returned array is overwritten by the next ``apply`` call unless ``out`` is given.
+        Apply to raw logits, before temperature, top-k or top-p. ``out`` may be ``logits`` itself
+        (in place; not another view overlapping it). Without ``out`` the returned array is
+        overwritten by the next ``apply`` call.
+        Logits should be finite or -inf; :meth:`validate` says which row is not.
         """
         t = self.tables
-        bias = t.bias_rows
+        bias = self._bias
         if logits.dtype != bias.dtype:
-            bias = t.bias(logits.dtype).bias_rows
+            bias = self._bias_as(logits.dtype)
         if out is None:
             out = self._buffer
             if out is None or out.shape != logits.shape or out.dtype != logits.dtype:
-                out = self._buffer = (
-                    logits.new_empty(logits.shape)
-                    if t.torch is not None
-                    else np.empty(logits.shape, dtype=logits.dtype)
-                )
+                out = self._buffer = self._empty_like(logits)
+        elif out is logits or (t.torch is not None and out.data_ptr() == logits.data_ptr()):
+            # In place: the rows are gathered into a buffer of their own, then added.
+            g = self._gathered
+            if g is None or g.shape != logits.shape or g.dtype != logits.dtype:
+                g = self._gathered = self._empty_like(logits)
+            if t.torch is not None:
+                t.torch.index_select(bias, 0, self.row(), out=g)
+                return out.add_(g)
+            bias.take(self.row(), 0, g, "clip")
+            return np.add(out, g, out=out)
         if t.torch is not None:
             t.torch.index_select(bias, 0, self.row(), out=out)
             return out.add_(logits)
         bias.take(self.row(), 0, out, "clip")
         return np.add(out, logits, out=out)
 
+    def _empty_like(self, logits: Any) -> Any:
+        if self.tables.torch is not None:
+            return logits.new_empty(logits.shape)
+        return np.empty(logits.shape, dtype=logits.dtype)
+
+    def _bias_as(self, dtype: Any) -> Any:
+        if not self._own:
+            return self.tables.bias(dtype).bias_rows
+        key = str(dtype)
+        if key not in self._cast:
+            self._cast[key] = self._bias.to(dtype) if self.tables.torch is not None else self._bias.astype(dtype)
+        return self._cast[key]
+
+    def validate(self, masked: Any, rows: Any = None) -> None:
+        """:class:`DecodeError` naming the first row of ``masked`` (``apply``'s result) that leaves no legal
+        choice: every allowed logit -inf, a NaN, or +inf (on a disallowed token, +inf turns NaN).
+        ``rows`` (bool [B]) limits the check to those rows. One reduction and one host synchronisation.
+
+        >>> import numpy as np
+        >>> from sslang import load_language
+        >>> auto = build_automaton(load_language())
+        >>> b = auto.start(2, backend="numpy")
+        >>> z = np.zeros((2, auto.vocab_size), dtype=np.float32); z[1] = -np.inf
+        >>> b.validate(b.apply(z))
+        Traceback (most recent call last):
+        ...
+        sslang.automaton.DecodeError: row 1 (state 1: START): every allowed token has logit -inf; ...
+        """
+        best = masked.amax(dim=-1) if self.tables.torch is not None else masked.max(axis=-1)
+        ok = self.tables.torch.isfinite(best) if self.tables.torch is not None else np.isfinite(best)
+        if rows is not None:
+            ok = ok | ~rows
+        if bool(ok.all()):
+            return
+        b = int((~ok).nonzero()[0][0]) if self.tables.torch is None else int((~ok).nonzero()[0, 0])
+        row = np.asarray(masked[b].float().cpu() if self.tables.torch is not None else masked[b], dtype=np.float64)
+        allowed = np.asarray(self.mask()[b].cpu() if self.tables.torch is not None else self.mask()[b])
+        a = self.automaton
+        name = a._name
+        if np.isnan(row[~allowed]).any():
+            k = int(np.flatnonzero(np.isnan(row) & ~allowed)[0])
+            why = f"logit NaN or +inf on {name(k)}, which is not allowed here"
+        elif np.isnan(row).any():
+            why = f"logit NaN on allowed token {name(int(np.flatnonzero(np.isnan(row))[0]))}"
+        elif np.isposinf(row).any():
+            why = f"logit +inf on allowed token {name(int(np.flatnonzero(np.isposinf(row))[0]))}"
+        else:
+            why = "every allowed token has logit -inf"
+        ids = np.flatnonzero(allowed)
+        some = ", ".join(name(int(k)) for k in ids[:3]) + (", …" if len(ids) > 3 else "")
+        state = int(self.state[b])
+        raise DecodeError(f"row {b} ({a.describe(state)}): {why}; the grammar allows {len(ids)} tokens here ({some})")
+
     def forced(self) -> Any:
         """The only allowed token of each sequence, or -1 where there is a choice."""
-        return self.tables.forced[self.row()]
+        return self._forced[self.row()]
 
     def advance(self, tokens: Any) -> None:
-        """Consume one token per sequence ([B] ints). A token the grammar does not allow (or outside
-        the vocabulary) moves its sequence to REJECT; the budget and reference windows are the mask's."""
+        """Consume one token per sequence ([B] ints). A token the grammar does not allow in the state (or
+        outside the vocabulary) moves its sequence to REJECT; the budget, the reference windows and the
+        origin's spans are the mask's, so pick tokens from the mask (``apply`` / ``mask``)."""
         t, idx = self.tables, self._idx
-        # Lockstep: every sequence spends one token (past STOP the rows ignore the budget).
+        # Lockstep: every sequence spends one token (finished ones keep their budget).
         if t.torch is not None:
             t.torch.clamp(tokens, -1, self.automaton.vocab_size, out=idx)
             idx.add_(self._key)
@@ -845,6 +1194,186 @@ class BatchState:
         """Sequences that consumed a token the automaton does not allow."""
         return self.state == self.automaton.reject
 
+    # -- off the hot path -----------------------------------------------------------
+    def reset(
+        self,
+        rows: Sequence[int] | np.ndarray | Any,
+        *,
+        max_length: int | Sequence[int] | None = None,
+        origin: Sequence[float] | Sequence[Sequence[float] | None] | None = None,
+        prefix: Prefix | Sequence[Prefix | None] | None = None,
+    ) -> None:
+        """Start new sequences in ``rows`` (continuous batching): just after START, or after ``prefix``.
+
+        ``max_length`` (one, or one per row; default: the row's cap so far), ``origin`` (one (x, y, z),
+        or one per row; default none) and ``prefix`` (one for all rows, or one per row: a Scene, a
+        TokenSequence, token ids from START, or None; a 2-D array gives one row each, trailing PAD
+        dropped) are as in :meth:`Automaton.start`. Other rows are untouched.
+        """
+        a, f = self.automaton, self.tables.fused
+        rows = np.atleast_1d(np.asarray(rows.cpu() if hasattr(rows, "cpu") else rows, dtype=np.int64))
+        n = len(rows)
+        caps = np.broadcast_to(
+            np.asarray(self._caps[rows] if max_length is None else max_length, dtype=np.int64), (n,)
+        ).copy()
+        if n and (caps.min() < 2 or caps.max() > a.max_length):
+            raise ValueError(
+                f"max_length must be in [2, {a.max_length}] (START and STOP), got {caps.min()}..{caps.max()}"
+            )
+        origins = _per_row_origins(origin, n)
+        prefixes = _per_row_prefixes(prefix, n, a.tokenizer.pad)
+        host = np.zeros((n, f.n_regs), dtype=np.int64)
+        s0 = a.start_state  # just after START, unless a prefix says otherwise
+        host[:, 0], host[:, 1], host[:, 2] = f.key[s0], f.rkey[s0] + caps - 1, rows * f.n_regs + f.cref[s0]
+        spans: list[list[tuple[int, int]] | None] = [None] * n
+        for i, (b, cap, o, p) in enumerate(zip(rows, caps, origins, prefixes, strict=True)):
+            if o is not None:
+                spans[i] = a.origin_spans(o)
+            if p is not None:
+                state, remaining, counts = a.prefix_state(a.prefix_tokens(p, o), int(cap), o)
+                host[i, 0] = f.key[state]
+                host[i, 1] = f.rkey[state] + remaining
+                host[i, 2] = int(b) * f.n_regs + f.cref[state]
+                host[i, 3 : 3 + f.n_counts] = counts[: f.n_counts]
+        static = [a._span_finder(fl) for fl in a.axis_fields]
+        moved = any(s is not None and s != static for s in spans)
+        if moved and not self._own:
+            self._own_rows()
+        for i, b in enumerate(rows):
+            self._caps[b] = caps[i]
+            self._origins[b] = None if origins[i] is None else tuple(float(v) for v in origins[i])  # type: ignore[union-attr]
+            self._spans[b] = spans[i]
+        if self._own:
+            host[:, 4 + f.n_counts :] = self._base + rows[:, None] * f.n_axes + np.arange(f.n_axes)
+            self._fill_rows(rows)
+        else:
+            host[:, 4 + f.n_counts :] = a.axis_rows
+        if self.tables.torch is not None:
+            torch = self.tables.torch
+            self._regs[torch.as_tensor(rows, device=self.tables.device)] = torch.as_tensor(
+                host, device=self.tables.device
+            )
+        else:
+            self._regs[rows] = host
+        self._row_valid = False
+
+    def reorder(self, indices: Sequence[int] | np.ndarray | Any) -> None:
+        """Row ``b`` continues what row ``indices[b]`` was (beam search: the parent of each beam).
+        Registers, caps, origins and the batch's own mask rows follow; the state of every row is copied."""
+        f = self.tables.fused
+        n = len(self)
+        host = np.asarray(indices.cpu() if hasattr(indices, "cpu") else indices, dtype=np.int64).reshape(-1)
+        if len(host) != n or (n and (host.min() < 0 or host.max() >= n)):
+            raise ValueError(f"reorder needs {n} row indices in [0, {n}), got {host.tolist()[:8]}…")
+        shift = (np.arange(n, dtype=np.int64) - host) * f.n_regs  # cref indexes the flat registers
+        if self.tables.torch is not None:
+            torch, dev = self.tables.torch, self.tables.device
+            idx = torch.as_tensor(host, device=dev)
+            torch.index_select(self._regs, 0, idx, out=self._step)
+            self._regs.copy_(self._step)
+            self._cref.add_(torch.as_tensor(shift, device=dev))
+        else:
+            self._regs[...] = self._regs[host]
+            self._cref += shift
+        self._caps = self._caps[host]
+        self._origins = [self._origins[i] for i in host]
+        self._spans = [self._spans[i] for i in host]
+        if self._own:
+            rows = np.arange(n, dtype=np.int64)
+            pos = self._base + rows[:, None] * f.n_axes + np.arange(f.n_axes)
+            if self.tables.torch is not None:
+                self._regs[:, 4 + f.n_counts :] = torch.as_tensor(pos, device=dev)
+            else:
+                self._regs[:, 4 + f.n_counts :] = pos
+            self._fill_rows(rows)
+        self._row_valid = False
+
+    def _own_rows(self) -> None:
+        """Give this batch its own mask tables: the automaton's rows, then one row per sequence and
+        coordinate class (row ``base + b * A + j``), rewritten when a row's origin changes."""
+        f = self.tables.fused
+        extra = len(self) * f.n_axes
+        if self.tables.torch is not None:
+            torch = self.tables.torch
+            t = self.tables
+            self._bias = torch.cat([t.bias_rows, t.bias_rows[:1].expand(extra, -1)]).contiguous()
+            self._allowed = torch.cat([t.allowed_rows, t.allowed_rows[:1].expand(extra, -1)]).contiguous()
+            self._forced = torch.cat([t.forced, t.forced[:1].expand(extra)]).contiguous()
+        else:
+            t = self.tables
+            self._bias = np.concatenate([t.bias_rows, np.repeat(t.bias_rows[:1], extra, 0)])
+            self._allowed = np.concatenate([t.allowed_rows, np.repeat(t.allowed_rows[:1], extra, 0)])
+            self._forced = np.concatenate([t.forced, np.repeat(t.forced[:1], extra)])
+        self._own = True
+        rows = np.arange(len(self), dtype=np.int64)
+        pos = self._base + rows[:, None] * f.n_axes + np.arange(f.n_axes)
+        if self.tables.torch is not None:
+            self._regs[:, 4 + f.n_counts :] = self.tables.torch.as_tensor(pos, device=self.tables.device)
+        else:
+            self._regs[:, 4 + f.n_counts :] = pos
+        self._fill_rows(rows)
+
+    def _fill_rows(self, rows: np.ndarray) -> None:
+        """Write the coordinate rows of ``rows`` from their spans (static where a row has no origin)."""
+        a, f = self.automaton, self.tables.fused
+        if not len(rows) or not f.n_axes:
+            return
+        static = [a._span_finder(fl) for fl in a.axis_fields]
+        allowed = np.zeros((len(rows), f.n_axes, a.vocab_size), dtype=bool)
+        forced = np.full((len(rows), f.n_axes), -1, dtype=np.int64)
+        for i, b in enumerate(rows):
+            for j, (lo, hi) in enumerate(self._spans[b] or static):
+                allowed[i, j, lo:hi] = True
+                if hi - lo == 1:
+                    forced[i, j] = lo
+        at = (self._base + rows[:, None] * f.n_axes + np.arange(f.n_axes)).reshape(-1)
+        allowed = allowed.reshape(-1, a.vocab_size)
+        bias = np.where(allowed, 0.0, -np.inf)
+        if self.tables.torch is not None:
+            torch, dev = self.tables.torch, self.tables.device
+            idx = torch.as_tensor(at, device=dev)
+            self._allowed[idx] = torch.as_tensor(allowed, device=dev)
+            self._bias[idx] = torch.as_tensor(bias, device=dev, dtype=self._bias.dtype)
+            self._forced[idx] = torch.as_tensor(forced.reshape(-1), device=dev, dtype=self._forced.dtype)
+        else:
+            self._allowed[at] = allowed
+            self._bias[at] = bias
+            self._forced[at] = forced.reshape(-1)
+        self._cast.clear()
+
+
+def _per_row_origins(origin: Any, n: int) -> list[Sequence[float] | None]:
+    if origin is None:
+        return [None] * n
+    arr = np.asarray(origin, dtype=object)
+    if arr.ndim == 1 and len(arr) == 3 and all(isinstance(v, int | float | np.number) for v in arr):
+        return [tuple(float(v) for v in arr)] * n
+    rows = list(origin)
+    if len(rows) != n:
+        raise ValueError(f"origin: one (x, y, z), or one per sequence ({n}); got {len(rows)}")
+    return [None if o is None else tuple(float(v) for v in o) for o in rows]
+
+
+def _per_row_prefixes(prefix: Any, n: int, pad: int) -> list[Any]:
+    if prefix is None:
+        return [None] * n
+    if isinstance(prefix, Scene | TokenSequence):
+        return [prefix] * n
+    if hasattr(prefix, "ndim") and prefix.ndim == 2:  # an array or tensor, one row each
+        rows = [[int(t) for t in r] for r in (prefix.tolist() if hasattr(prefix, "tolist") else prefix)]
+        out = []
+        for r in rows:
+            while r and r[-1] == pad:
+                r.pop()
+            out.append(r)
+        prefix = out
+    elif hasattr(prefix, "ndim") or (len(prefix) and isinstance(prefix[0], int | np.integer)):
+        return [prefix] * n  # one token sequence for every row
+    rows = list(prefix)
+    if len(rows) != n:
+        raise ValueError(f"prefix: one for every sequence, or one per sequence ({n}); got {len(rows)}")
+    return rows
+
 
 class Cursor:
     """One sequence's automaton state in Python scalars (see :meth:`Automaton.cursor`).
@@ -854,6 +1383,7 @@ class Cursor:
     """
 
     __slots__ = (
+        "_done",
         "_inc",
         "_next",
         "_ok",
@@ -876,6 +1406,7 @@ class Cursor:
         self.counts = [0] * (len(a.counted) + 1)
         self._next, self._ok, self._rows, self._ref, self._inc = a._scalar_tables()
         self._reject = a.reject
+        self._done = a._done_list
         self.mask_row = self._rows[self.state][self.remaining] + self.counts[self._ref[self.state]]
 
     def row(self) -> int:
@@ -898,8 +1429,10 @@ class Cursor:
             s = self._next[self.state][token] if token >= 0 and self._ok[self.mask_row][token] else self._reject
         except IndexError:
             s = self._reject
+        r = self.remaining
+        if not self._done[self.state]:  # a finished sequence keeps its budget
+            r = self.remaining = r - 1
         self.state = s
-        r = self.remaining = self.remaining - 1
         col = self._inc[s]
         if col >= 0:
             self.counts[col] += 1

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import metadata, resources
 from pathlib import Path
@@ -23,13 +24,20 @@ from .errors import SslangError, suggest
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "Pragma",
     "available_extensions",
     "base_commands",
     "base_fragments",
     "extension_commands",
     "extension_fragment",
+    "is_path_extension",
+    "module_source",
+    "pragma_entries",
     "pragma_extensions",
 ]
+
+#: Longest extension name or path accepted (longer ones are an error, not an OS failure).
+MAX_NAME = 255
 
 #: Third-party extension packages register here: ``name = "pkg.module"``, with the
 #: declaration ``module.lark`` beside ``module.py``.
@@ -82,6 +90,37 @@ def extension_commands() -> dict[str, str]:
 _PRAGMA = re.compile(r"#\s*ext:\s*([\w\s./\\-]*)")
 
 
+@dataclass(frozen=True)
+class Pragma:
+    """One extension named by a scene's ``# ext:`` comment, and where (1-based line and column)."""
+
+    name: str
+    line: int
+    column: int
+    source_line: str
+
+
+def pragma_entries(text: str) -> list[Pragma]:
+    """The extensions a scene names in its leading ``# ext:`` comment, with their positions.
+
+    >>> [(p.name, p.line, p.column) for p in pragma_entries("# a room\\n# ext: prim  stairs.lark\\nmake_wall")]
+    [('prim', 2, 8), ('stairs.lark', 2, 14)]
+    """
+    for n, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s:
+            continue
+        if not s.startswith("#"):
+            break
+        m = _PRAGMA.match(s)
+        if m:
+            lead = len(line) - len(line.lstrip())
+            return [
+                Pragma(w.group(0), n, lead + m.start(1) + w.start() + 1, line) for w in re.finditer(r"\S+", m.group(1))
+            ]
+    return []
+
+
 def pragma_extensions(text: str) -> tuple[str, ...]:
     """Extensions a scene file names in a leading comment, ``# ext: prim door_state``.
 
@@ -90,25 +129,57 @@ def pragma_extensions(text: str) -> tuple[str, ...]:
     >>> pragma_extensions("# ext: prim door_state\\nmake_wall, id=0")
     ('prim', 'door_state')
     """
-    for line in text.splitlines():
-        s = line.strip()
-        if not s:
-            continue
-        if not s.startswith("#"):
-            break
-        m = _PRAGMA.match(s)
-        if m:
-            return tuple(m.group(1).split())
-    return ()
+    return tuple(p.name for p in pragma_entries(text))
+
+
+def is_path_extension(name: str) -> bool:
+    """Whether an extension is named by its ``.lark`` file (its Python is then user code from
+    that folder, not an installed package).
+
+    >>> is_path_extension("prim"), is_path_extension("examples/stairs/stairs.lark")
+    (False, True)
+    """
+    return name.endswith(".lark") or "/" in name or "\\" in name
+
+
+def _read_declaration(path: Path, shown: str) -> str:
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise SslangError(f"{shown}: cannot read the extension ({e.strerror or e})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+        raise SslangError(
+            f"{shown}:{line}:{col}: error: the declaration file is not UTF-8 (byte 0x{data[e.start]:02x})"
+        ) from None
 
 
 def extension_fragment(name: str) -> Fragment:
+    """The declaration of one extension: a bundled name, an entry point, or a ``.lark`` path
+    (with the ``.py`` of the same stem beside it as its module). SslangError when it cannot be
+    found or read.
+
+    >>> extension_fragment("pillar").module
+    'sslang.extensions.pillar'
+    """
+    if len(name) > MAX_NAME:
+        raise SslangError(f"extension name too long ({len(name)} characters; at most {MAX_NAME}): {name[:40]}…")
     path = Path(name)
-    if name.endswith(".lark") or "/" in name or "\\" in name:
-        if not path.is_file():
+    if is_path_extension(name):
+        try:
+            found = path.is_file()
+        except OSError as e:
+            raise SslangError(f"extension file {name}: {e.strerror or e}") from None
+        if not found:
             raise SslangError(f"extension file not found: {name}")
         module = path.with_suffix(".py")
-        return Fragment(str(path), path.read_text(encoding="utf-8"), path.stem, str(module) if module.is_file() else "")
+        return Fragment(str(path), _read_declaration(path, name), path.stem, str(module) if module.is_file() else "")
+    if not re.fullmatch(r"[A-Za-z_][\w.-]*", name):
+        known = list(available_extensions())
+        raise SslangError(f"unknown extension '{name}' (available: {', '.join(known)}, or a .lark path)")
     root = resources.files("sslang.extensions")
     res = root.joinpath(f"{name}.lark")
     if res.is_file():
@@ -127,12 +198,42 @@ def extension_fragment(name: str) -> Fragment:
             lark_file = Path(spec.origin).with_suffix(".lark")
             if not lark_file.is_file():
                 raise SslangError(f"extension '{name}': no declaration {lark_file}")
-            return Fragment(str(lark_file), lark_file.read_text(encoding="utf-8"), name, ep.value)
+            return Fragment(str(lark_file), _read_declaration(lark_file, str(lark_file)), name, ep.value)
     known = list(available_extensions())
     hint = suggest(name, known)
     raise SslangError(
         f"unknown extension '{name}'" + (f"; {hint}" if hint else "") + f" (available: {', '.join(known)})"
     )
+
+
+def module_source(fragment: Fragment) -> bytes:
+    """The Python source behind an extension, as the language hash covers it: for a ``.lark``
+    path, every ``*.py`` in its folder (the module and the helpers it may import); for a bundled
+    or entry-point module, its file. Empty when the extension has no module. Read, never run.
+
+    >>> b"GEOMETRY" in module_source(extension_fragment("pillar"))
+    True
+    >>> module_source(base_fragments()[0])
+    b''
+    """
+    if not fragment.module:
+        return b""
+    if is_path_extension(fragment.module):
+        folder = Path(fragment.module).parent
+        out = []
+        for f in sorted(folder.glob("*.py")):
+            try:
+                out.append(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+            except OSError:
+                continue
+        return b"".join(out)
+    try:
+        spec = importlib.util.find_spec(fragment.module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.origin or not Path(spec.origin).is_file():
+        return fragment.module.encode()
+    return Path(spec.origin).read_bytes()
 
 
 @lru_cache(maxsize=1)

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError, SslangError, TokenizeError
-from .language import Language, load_language
+from .language import Language, load_language, read_scene_file, scene_language
+from .output import atomic_path
 from .scene import scene_paths
 
 __all__ = ["CorpusSummary", "build_corpus", "load_corpus"]
@@ -46,10 +47,10 @@ def _tokenize_chunk(args: tuple) -> list[tuple[str, object]]:
     out: list[tuple[str, object]] = []
     for p in paths:
         try:
-            seq = tok.tokenize(lang.read_file(p), origin=origin)
+            seq = tok.tokenize(read_scene_file(p, lang), origin=origin)
             out.append((p, (seq.tokens, seq.slots, seq.origin)))
         except (SceneError, TokenizeError) as e:
-            out.append((p, f"{p}: {e}" if isinstance(e, TokenizeError) else str(e)))
+            out.append((p, f"{p}: {e}" if isinstance(e, TokenizeError) and not e.diagnostics else str(e)))
         except OSError as e:
             out.append((p, f"{p}: {e.strerror or e}"))
     return out
@@ -65,10 +66,12 @@ def build_corpus(
     origin: Sequence[float] | None = None,
     skip_invalid: bool = False,
     progress: bool = True,
+    overwrite: bool = True,
 ) -> CorpusSummary:
     """Tokenize every scene under ``folder`` into ``output`` (written atomically).
 
-    An invalid scene fails the whole run with every message, unless ``skip_invalid``.
+    An invalid scene fails the whole run with every message, unless ``skip_invalid``. With
+    ``overwrite=False`` an existing ``output`` is an error (:class:`~sslang.output.OutputError`).
 
     >>> import tempfile, pathlib
     >>> from sslang import load_language
@@ -83,17 +86,29 @@ def build_corpus(
     paths = scene_paths(folder)
     if not paths:
         raise SslangError(f"{folder}: no scene files (*.ssl, *.txt) found")
+    # One language for the whole corpus: the given one and every extension a file's
+    # "# ext:" comment names (what sslang synth writes), so that every scene is tokenized.
+    pragma_errors: dict[str, str] = {}
+    for p in paths:
+        try:
+            with open(p, "rb") as f:
+                head = f.read(1 << 16).decode("utf-8", errors="replace")
+            language = scene_language(language, head, p)
+        except SceneError as e:
+            pragma_errors[str(p)] = str(e)
+        except OSError as e:
+            pragma_errors[str(p)] = f"{p}: {e.strerror or e}"
     chunk = max(1, min(256, len(paths) // max(1, workers * 4)))
     jobs = [
         (
-            language.extensions,
+            language.selection,
             profile,
             None if origin is None else tuple(origin),
-            [str(p) for p in paths[i : i + chunk]],
+            [str(p) for p in paths[i : i + chunk] if str(p) not in pragma_errors],
         )
         for i in range(0, len(paths), chunk)
     ]
-    results: dict[str, object] = {}
+    results: dict[str, object] = dict(pragma_errors)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -119,18 +134,17 @@ def build_corpus(
     offsets = np.zeros(len(good) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(t) for t in tokens])
     names = np.array([os.path.relpath(p, folder) for p, _ in good])
-    tmp = output.with_name(output.name + ".tmp.npz")
-    np.savez(
-        tmp,
-        tokens=np.concatenate(tokens) if tokens else np.zeros(0, np.int32),
-        slots=np.concatenate([v[1] for _, v in good]) if good else np.zeros(0, np.int32),  # type: ignore[index]
-        offsets=offsets,
-        names=names,
-        origins=np.array([v[2] for _, v in good], dtype=np.float64).reshape(-1, 3),  # type: ignore[index]
-        profile=np.array(profile),
-        language=np.array(language.hash),
-    )
-    os.replace(tmp, output)
+    with atomic_path(output, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+        np.savez(  # to a file object: numpy adds no suffix, and the temporary name is never a user's file
+            fh,
+            tokens=np.concatenate(tokens) if tokens else np.zeros(0, np.int32),
+            slots=np.concatenate([v[1] for _, v in good]) if good else np.zeros(0, np.int32),  # type: ignore[index]
+            offsets=offsets,
+            names=names,
+            origins=np.array([v[2] for _, v in good], dtype=np.float64).reshape(-1, 3),  # type: ignore[index]
+            profile=np.array(profile),
+            language=np.array(language.hash),
+        )
     skipped = tuple(p for p in results if isinstance(results[p], str))
     return CorpusSummary(len(good), int(offsets[-1]), skipped, str(output))
 

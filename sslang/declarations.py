@@ -379,6 +379,15 @@ class _Reader:
         if key is None:
             self.error(d.fragment, d.line, f"in {d.name}: a parameter key must be a string literal", tname)
             return None
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key):
+            # A scene writes "key=value": a key with a space, '=' or ',' could never be read back.
+            self.error(
+                d.fragment,
+                d.line,
+                f"in {d.name}: parameter key {key!r} must be a word (letters, digits, '_'; not starting with a digit)",
+                f'"{key}"',
+            )
+            return None
         vtype = self._type(_unwrap(args[1]), d, key)
         if vtype is None:
             return None

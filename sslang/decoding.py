@@ -1,4 +1,4 @@
-"""Constrained decoding with any model: a decode loop over a step function, and sampling strategies.
+"""Constrained decoding with any model: a decode loop over a step function, beam search, samplers.
 
 The model is a *step function* (torch; this module imports torch only when called)::
 
@@ -8,13 +8,25 @@ The model is a *step function* (torch; this module imports torch only when calle
 token is the tokenizer's, i.e. the decoder's "type" input), ``cache`` is whatever the step
 function returned last time (None on the first call), and ``logits`` are the scores of the next
 token. A model with a key-value cache keeps in ``cache`` how many positions it has seen and runs
-only the new ones: when every sequence's next token is forced (exactly one is allowed), the loop
-appends it without calling the model, so a call may bring more than one new position.
+only the new ones: when every sequence's next token is forced (exactly one is allowed, or it is
+part of a given prefix), the loop appends it without calling the model, so a call may bring more
+than one new position.
 
 Every step masks the raw logits with the automaton (one row gather and one add), then applies
 temperature, top-k and top-p (nucleus) to the masked logits — never the other way round, or the
 nucleus could hold no legal token — and draws one uniform per sequence and step from a seeded
-generator, forced or not, so outputs do not depend on whether forced tokens skip the model.
+generator, forced or not, so outputs do not depend on whether forced tokens skip the model. A row
+whose logits leave no legal choice (every allowed logit -inf, a NaN, +inf) stops the loop at that
+step with a :class:`~sslang.automaton.DecodeError` naming the row and the state.
+
+:func:`decode` also takes a ``prefix`` (a partial scene such as its known walls, or tokens: the
+rest is decoded after it, conditioned on it), the ``origin`` the scene is detokenized with (the
+mask then allows only coordinates that land inside the declared ranges), and ``beam`` (beam
+search, :func:`beam_search`). Its result has one log-probability per entity, a confidence.
+
+For a loop of your own, the per-step API is :class:`~sslang.automaton.BatchState` (``start``,
+``apply``, ``validate``, ``advance``, ``slots``, ``reset``, ``reorder``), :func:`choose` and
+:func:`filter_logits`; :class:`sslang.hf.SceneLogitsProcessor` adapts it to Hugging Face ``generate``.
 
 >>> import torch
 >>> from sslang import load_language
@@ -28,6 +40,9 @@ generator, forced or not, so outputs do not depend on whether forced tokens skip
 [True, True]
 >>> len(out.scenes[0]) == len(out.entity_logprobs[0])
 True
+>>> best = decode(step, auto, 2, max_length=40, beam=3)   # beam search: the likeliest of 3 beams
+>>> bool(best.logprob[0] >= decode(step, auto, 1, max_length=40).logprob[0] - 1e-4)
+True
 """
 
 from __future__ import annotations
@@ -35,22 +50,38 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .automaton import Automaton
+from .automaton import Automaton, DecodeError, Prefix
+from .scene import Scene
+from .tokenizer import TokenSequence
 
 if TYPE_CHECKING:
     import torch
 
-    from .scene import Scene
+    from .automaton import BatchState
 
-__all__ = ["GREEDY", "Decoded", "Sampling", "StepFunction", "choose", "decode"]
+__all__ = [
+    "GREEDY",
+    "Decoded",
+    "ReorderCache",
+    "Sampling",
+    "StepFunction",
+    "beam_search",
+    "choose",
+    "decode",
+    "filter_logits",
+]
 
 #: ``step(tokens[B, t], slots[B, t], cache) -> (logits[B, V], cache)``; see the module docstring.
 StepFunction = Callable[[Any, Any, Any], tuple[Any, Any]]
+
+#: ``reorder_cache(cache, parents[B]) -> cache``: row ``b`` of the new cache is row ``parents[b]`` of
+#: the old one (beam search).
+ReorderCache = Callable[[Any, Any], Any]
 
 
 @dataclass(frozen=True)
@@ -86,12 +117,15 @@ GREEDY = Sampling(temperature=0.0)
 
 @dataclass
 class Decoded:
-    """What :func:`decode` returns, one entry per sequence.
+    """What :func:`decode` returns, one entry per sequence (per scene, with beam search: its best beam).
 
     ``tokens`` and ``slots`` run from START to STOP; ``entity_logprobs[i][j]`` is the log-probability
     (under the masked model distribution at temperature 1) of entity ``j`` of ``scenes[i]``: the sum
     over its PART, command and value tokens, a confidence for ranking detections across scenes.
-    ``token_logprobs`` has one value per token (0 for START and for forced tokens).
+    ``token_logprobs`` has one value per token (0 for START, for forced tokens and for the prefix's
+    tokens); ``logprob`` is their sum (the beam score). The first ``prefix_entities[i]`` entities of
+    ``scenes[i]`` began in the given prefix (their logprob covers only the tokens decoded after
+    it). ``origins[i]`` is the origin ``scenes[i]`` was detokenized with.
     """
 
     tokens: list[np.ndarray]
@@ -101,6 +135,9 @@ class Decoded:
     scenes: list[Scene]
     model_calls: int
     steps: int
+    logprob: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    prefix_entities: list[int] = field(default_factory=list)
+    origins: list[tuple[float, ...] | None] = field(default_factory=list)
 
 
 def choose(masked: torch.Tensor, sampling: Sampling, uniforms: torch.Tensor) -> torch.Tensor:
@@ -137,6 +174,36 @@ def choose(masked: torch.Tensor, sampling: Sampling, uniforms: torch.Tensor) -> 
     return (order.gather(1, j) if filtered else j).squeeze(1)
 
 
+def filter_logits(masked: torch.Tensor, sampling: Sampling) -> torch.Tensor:
+    """Masked logits [B, V] divided by the temperature, with -inf outside top-k and the top-p nucleus
+    (greedy: everything but the best token): sampling from ``softmax`` of the result is what
+    :func:`choose` samples. For samplers of other libraries (Hugging Face's, say), after the mask.
+
+    >>> import torch
+    >>> z = torch.tensor([[0.0, float("-inf"), 1.0, 3.0]])
+    >>> filter_logits(z, Sampling(top_k=2)).tolist(), filter_logits(z, GREEDY).tolist()
+    ([[-inf, -inf, 1.0, 3.0]], [[-inf, -inf, -inf, 3.0]])
+    """
+    import torch
+
+    z = masked.float()
+    if sampling.greedy:
+        keep = torch.zeros_like(z, dtype=torch.bool).scatter_(1, z.argmax(dim=-1, keepdim=True), True)
+        return z.masked_fill(~keep, float("-inf"))
+    z = z / sampling.temperature
+    if sampling.top_k == 0 and sampling.top_p == 1:
+        return z
+    s, order = z.sort(dim=-1, descending=True)
+    keep = torch.ones_like(s, dtype=torch.bool)
+    if sampling.top_k > 0:
+        keep[:, sampling.top_k :] = False
+    if sampling.top_p < 1:
+        probs = torch.softmax(s.masked_fill(~keep, float("-inf")), dim=-1)
+        keep &= (probs.cumsum(dim=-1) - probs) < sampling.top_p
+    out = torch.full_like(z, float("-inf"))
+    return out.scatter_(1, order, s.masked_fill(~keep, float("-inf")))
+
+
 def decode(
     step: StepFunction,
     automaton: Automaton,
@@ -147,37 +214,64 @@ def decode(
     seed: int = 0,
     device: Any = None,
     skip_forced: bool = True,
-    origin: Sequence[float] | None = None,
+    origin: Sequence[float] | Sequence[Sequence[float] | None] | None = None,
+    prefix: Prefix | Sequence[Prefix | None] | None = None,
+    beam: int = 1,
+    reorder_cache: ReorderCache | None = None,
     check_every: int = 16,
 ) -> Decoded:
     """Decode ``batch_size`` scenes with ``step`` under ``automaton``; see the module docstring.
 
     ``max_length`` caps each sequence (START and STOP included; one value, or one per sequence;
     default the tokenizer's). Every sequence ends with STOP within its cap and detokenizes to a scene
-    the reader accepts. ``skip_forced`` appends forced tokens without a model call (the outputs
-    are identical either way); deciding that needs one host synchronisation per step, and the loop
-    also checks every ``check_every`` steps whether all sequences are finished.
+    the reader accepts.
+
+    ``origin`` is what the scenes are detokenized with (one (x, y, z), or one per sequence): for
+    the ase profile the point cloud's minimum corner, for a voxelized input its shift. The mask
+    then allows only coordinate tokens whose shifted value is inside the declared range.
+
+    ``prefix`` (one for all, or one per sequence; None: none) is what each sequence starts with:
+    a partial Scene (say, its known walls: the model then predicts the doors, windows and objects),
+    a TokenSequence, or token ids from START. It is checked first (:class:`DecodeError` naming the
+    position), then fed to the model as forced tokens; the profile's command order still applies
+    (in the native profile, walls come before doors). A Scene is tokenized with ``origin``.
+
+    ``beam`` > 1 runs :func:`beam_search` (greedy only); ``reorder_cache`` is passed on to it.
+
+    ``skip_forced`` appends forced tokens without a model call (the outputs are identical either
+    way); deciding that needs one host synchronisation per step, and the loop also checks every
+    ``check_every`` steps whether all sequences are finished. A row whose logits leave no legal
+    choice raises :class:`DecodeError` at that step.
     """
+    if beam != 1:
+        if beam < 1:
+            raise ValueError(f"beam must be >= 1, got {beam}")
+        if not sampling.greedy:
+            raise ValueError("beam search picks the likeliest sequences: use sampling=GREEDY (the default) with beam")
+        return beam_search(
+            step,
+            automaton,
+            batch_size,
+            beam,
+            max_length=max_length,
+            device=device,
+            origin=origin,
+            prefix=prefix,
+            reorder_cache=reorder_cache,
+            skip_forced=skip_forced,
+        )
     import torch
 
-    tok = automaton.tokenizer
-    device = torch.device(device) if device is not None else torch.device("cpu")
-    caps = np.broadcast_to(np.asarray(automaton.max_length if max_length is None else max_length), (batch_size,))
-    width = int(caps.max(initial=2))
-    batch = automaton.start(batch_size, caps, backend="torch", device=device)
-    tokens = torch.full((batch_size, width), tok.pad, dtype=torch.long, device=device)
-    slots = torch.full((batch_size, width), tok.pad_slot, dtype=torch.long, device=device)
-    logprobs = torch.zeros((batch_size, width), dtype=torch.float32, device=device)
-    tokens[:, 0] = tok.start
-    slots[:, 0] = tok.start_slot
-    gen = torch.Generator(device=device).manual_seed(seed)
+    run = _Run(automaton, batch_size, max_length, device, origin, prefix)
+    batch, tokens, slots, logprobs = run.batch, run.tokens, run.slots, run.logprobs
+    gen = torch.Generator(device=run.device).manual_seed(seed)
     cache: Any = None
     calls = 0
     buffer = None
     t = 1
-    for t in range(1, width):
-        forced = batch.forced()
-        uniforms = torch.rand(batch_size, generator=gen, device=device)  # drawn whether used or not
+    for t in range(1, run.width):
+        forced = run.forced(t)
+        uniforms = torch.rand(batch_size, generator=gen, device=run.device)  # drawn whether used or not
         if skip_forced and bool((forced >= 0).all()):
             if bool(batch.finished.all()):
                 break
@@ -185,40 +279,243 @@ def decode(
         else:
             logits, cache = step(tokens[:, :t], slots[:, :t], cache)
             calls += 1
-            if buffer is None or buffer.dtype != logits.dtype:
+            if buffer is None or buffer.dtype != logits.dtype or buffer.shape != logits.shape:
                 buffer = torch.empty_like(logits)
             masked = batch.apply(logits, out=buffer)
-            nxt = choose(masked, sampling, uniforms)
-            logprobs[:, t] = torch.log_softmax(masked.float(), dim=-1).gather(1, nxt.unsqueeze(1)).squeeze(1)
+            free = forced < 0
+            chosen = choose(masked, sampling, uniforms)
+            lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
+            if not bool((torch.isfinite(lp) | ~free).all()):
+                _raise_bad(batch, masked, free, t)
+            # Forced rows take their token (the prefix's, or the only allowed one) at log-probability 0.
+            nxt, logprobs[:, t] = torch.where(free, chosen, forced), torch.where(free, lp, 0.0)
         tokens[:, t] = nxt
         batch.advance(nxt)
         slots[:, t] = batch.slots
         if t % check_every == 0 and bool(batch.finished.all()):
             break
-    return _collect(automaton, tokens.cpu().numpy(), slots.cpu().numpy(), logprobs.cpu().numpy(), calls, t, origin)
+    return run.collect(calls, t)
 
 
-def _collect(
+def beam_search(
+    step: StepFunction,
     automaton: Automaton,
-    tokens: np.ndarray,
-    slots: np.ndarray,
-    logprobs: np.ndarray,
-    calls: int,
-    steps: int,
-    origin: Sequence[float] | None,
+    batch_size: int,
+    beam: int,
+    *,
+    max_length: int | Sequence[int] | None = None,
+    device: Any = None,
+    origin: Sequence[float] | Sequence[Sequence[float] | None] | None = None,
+    prefix: Prefix | Sequence[Prefix | None] | None = None,
+    reorder_cache: ReorderCache | None = None,
+    skip_forced: bool = True,
 ) -> Decoded:
-    tok = automaton.tokenizer
-    out_t, out_s, out_lp, out_e, scenes = [], [], [], [], []
-    for row, srow, lrow in zip(tokens, slots, logprobs, strict=True):
-        stops = np.flatnonzero(row == tok.stop)
-        end = int(stops[0]) if stops.size else len(row) - 1
-        seq, sl, lp = row[: end + 1], srow[: end + 1], lrow[: end + 1]
-        # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
-        starts = np.flatnonzero(sl == tok.part_slot)
-        bounds = np.append(starts, end)
-        out_e.append(np.array([lp[a:b].sum() for a, b in itertools.pairwise(bounds)], dtype=np.float64))
-        out_t.append(seq)
-        out_s.append(sl)
-        out_lp.append(lp)
-        scenes.append(tok.detokenize(seq, origin))
-    return Decoded(out_t, out_s, out_lp, out_e, scenes, calls, steps)
+    """The likeliest sequence of each of ``batch_size`` scenes, by beam search with ``beam`` beams.
+
+    The step function sees ``batch_size * beam`` rows (scene ``i``'s beams are rows ``i * beam`` to
+    ``i * beam + beam - 1``). A beam's score is the sum of its token log-probabilities under the
+    masked model distribution; each step keeps the ``beam`` best (beam, token) extensions of every
+    scene, and a finished beam goes on with PAD at no cost, so finished and open beams compete on
+    the same score. After each model call the beams are reordered: the automaton rows, the token
+    history and the cache, with ``reorder_cache(cache, parents)`` (default: every tensor in the
+    cache — nested in tuples, lists or dicts — whose first dimension is the row count is indexed
+    by ``parents``, an object's own ``reorder(parents)`` method is called, numbers are kept, and
+    any other object is a TypeError rather than a silently stale cache). Other arguments are as in
+    :func:`decode`; the result has the best beam of each scene, and ``logprob`` is its score.
+
+    >>> import torch
+    >>> from sslang import load_language
+    >>> from sslang.automaton import build_automaton
+    >>> auto = build_automaton(load_language())
+    >>> def step(tokens, slots, cache):
+    ...     g = torch.Generator().manual_seed(int(tokens[:, -1].sum()) % 1000)
+    ...     return torch.randn(1, auto.vocab_size, generator=g).expand(tokens.shape[0], -1), cache
+    >>> out = beam_search(step, auto, 1, 4, max_length=30)
+    >>> auto.accepts(out.tokens[0], 30), bool(np.isclose(out.logprob[0], out.token_logprobs[0].sum()))
+    (True, True)
+    """
+    import torch
+
+    if beam < 1:
+        raise ValueError(f"beam must be >= 1, got {beam}")
+    rows = batch_size * beam
+    caps = np.broadcast_to(
+        np.asarray(automaton.max_length if max_length is None else max_length), (batch_size,)
+    ).repeat(beam)
+    origins = _repeat(origin, batch_size, beam, is_one=_is_one_origin)
+    prefixes = _repeat(prefix, batch_size, beam, is_one=_is_one_prefix)
+    run = _Run(automaton, rows, caps, device, origins, prefixes)
+    batch, tokens, slots, logprobs = run.batch, run.tokens, run.slots, run.logprobs
+    reorder = _reorder_cache if reorder_cache is None else reorder_cache
+    dev, v = run.device, automaton.vocab_size
+    scores = torch.zeros(batch_size, beam, dtype=torch.float64, device=dev)
+    scores[:, 1:] = float("-inf")  # one live beam at first: no duplicates
+    scores = scores.view(-1)
+    first = (torch.arange(batch_size, device=dev) * beam).unsqueeze(1)
+    cache: Any = None
+    calls = 0
+    buffer = None
+    t = 1
+    for t in range(1, run.width):
+        forced = run.forced(t)
+        if skip_forced and bool((forced >= 0).all()):
+            if bool(batch.finished.all()):
+                break
+            nxt = forced  # one candidate per beam, at no cost: the order stays
+        else:
+            logits, cache = step(tokens[:, :t], slots[:, :t], cache)
+            calls += 1
+            if buffer is None or buffer.dtype != logits.dtype or buffer.shape != logits.shape:
+                buffer = torch.empty_like(logits)
+            masked = batch.apply(logits, out=buffer)
+            free = forced < 0
+            logp = torch.log_softmax(masked.float(), dim=-1)
+            if not bool((torch.isfinite(logp.amax(dim=-1)) | ~free).all()):
+                _raise_bad(batch, masked, free, t)
+            # A forced row (the grammar's only token, or the prefix's) has one candidate, at no cost.
+            one = torch.full_like(logp, float("-inf")).scatter_(1, forced.clamp(min=0).unsqueeze(1), 0.0)
+            logp = torch.where(free.unsqueeze(1), logp, one)
+            cand = (scores.unsqueeze(1) + logp.double()).view(batch_size, beam * v)
+            top, idx = cand.topk(beam, dim=1)
+            # Fewer live candidates than beams: the rest copy the best one, dead (-inf), never chosen.
+            dead = torch.isneginf(top)
+            idx = torch.where(dead, idx[:, :1], idx)
+            parents = (first + idx // v).view(-1)
+            nxt = (idx % v).view(-1)
+            tokens[:, :t] = tokens[parents, :t]
+            slots[:, :t] = slots[parents, :t]
+            logprobs[:, :t] = logprobs[parents, :t]
+            logprobs[:, t] = logp[parents, nxt].float()
+            scores = top.view(-1)
+            batch.reorder(parents)
+            if cache is not None:
+                cache = reorder(cache, parents)
+        tokens[:, t] = nxt
+        batch.advance(nxt)
+        slots[:, t] = batch.slots
+    best = np.arange(batch_size) * beam  # top-k keeps each scene's beams sorted: the first is the best
+    return run.collect(calls, t, rows=best)
+
+
+class _Run:
+    """The arrays of one decode: the batch state, token / slot / log-probability histories, prefixes."""
+
+    def __init__(
+        self,
+        automaton: Automaton,
+        rows: int,
+        max_length: Any,
+        device: Any,
+        origin: Any,
+        prefix: Any,
+    ):
+        import torch
+
+        self.automaton = automaton
+        tok = automaton.tokenizer
+        self.device = dev = torch.device(device) if device is not None else torch.device("cpu")
+        caps = np.broadcast_to(np.asarray(automaton.max_length if max_length is None else max_length), (rows,))
+        self.width = width = int(caps.max(initial=2))
+        self.batch: BatchState = automaton.start(rows, caps, backend="torch", device=dev, origin=origin)
+        self.tokens = torch.full((rows, width), tok.pad, dtype=torch.long, device=dev)
+        self.slots = torch.full((rows, width), tok.pad_slot, dtype=torch.long, device=dev)
+        self.logprobs = torch.zeros((rows, width), dtype=torch.float32, device=dev)
+        self.tokens[:, 0] = tok.start
+        self.slots[:, 0] = tok.start_slot
+        self.pre: Any = None
+        self.prefix_lengths = np.ones(rows, dtype=np.int64)
+        if prefix is not None:
+            # Checked here (DecodeError naming the position), then fed as forced tokens.
+            pre = np.full((rows, width), -1, dtype=np.int64)
+            for b, toks in enumerate(automaton.prefix_rows(prefix, rows, self.batch.origins, caps)):
+                if toks is not None:
+                    pre[b, : len(toks)] = toks
+                    self.prefix_lengths[b] = len(toks)
+            self.pre = torch.from_numpy(pre).to(dev)
+
+    def forced(self, t: int) -> Any:
+        """The token each row must take at step ``t`` (the prefix's, or the grammar's only one), or -1."""
+        forced = self.batch.forced()
+        if self.pre is None:
+            return forced
+        p = self.pre[:, t]
+        return forced.where(p < 0, p)
+
+    def collect(self, calls: int, steps: int, rows: np.ndarray | None = None) -> Decoded:
+        tok = self.automaton.tokenizer
+        tokens, slots, logprobs = (x.cpu().numpy() for x in (self.tokens, self.slots, self.logprobs))
+        origins = self.batch.origins
+        pick = np.arange(len(tokens)) if rows is None else rows
+        out = Decoded([], [], [], [], [], calls, steps, np.zeros(len(pick)), [], [])
+        for k, i in enumerate(pick):
+            row, srow, lrow = tokens[i], slots[i], logprobs[i]
+            stops = np.flatnonzero(row == tok.stop)
+            end = int(stops[0]) if stops.size else len(row) - 1
+            seq, sl, lp = row[: end + 1], srow[: end + 1], lrow[: end + 1]
+            # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
+            starts = np.flatnonzero(sl == tok.part_slot)
+            bounds = np.append(starts, end)
+            out.entity_logprobs.append(
+                np.array([lp[a:b].sum() for a, b in itertools.pairwise(bounds)], dtype=np.float64)
+            )
+            out.tokens.append(seq)
+            out.slots.append(sl)
+            out.token_logprobs.append(lp)
+            out.logprob[k] = float(lp.astype(np.float64).sum())
+            out.prefix_entities.append(int((starts < self.prefix_lengths[i]).sum()))
+            out.origins.append(origins[i])
+            out.scenes.append(tok.detokenize(seq, origins[i]))
+        return out
+
+
+def _raise_bad(batch: BatchState, masked: Any, free: Any, t: int) -> None:
+    """The DecodeError of the first row that had a choice and no legal one (see BatchState.validate)."""
+    try:
+        batch.validate(masked, rows=free)
+    except DecodeError as e:
+        raise DecodeError(f"step {t}: {e}") from None
+    raise DecodeError(f"step {t}: a row's log-probabilities are not finite")  # pragma: no cover - validate raises
+
+
+def _reorder_cache(cache: Any, parents: Any) -> Any:
+    """Every tensor in ``cache`` (tuples, lists, dicts) whose first dimension is the row count, indexed;
+    an object with a ``reorder(parents)`` method is reordered by it; numbers and strings are kept."""
+    if hasattr(cache, "index_select") and getattr(cache, "ndim", 0) >= 1:
+        return cache.index_select(0, parents.to(cache.device)) if cache.shape[0] == len(parents) else cache
+    if isinstance(cache, tuple | list):
+        return type(cache)(_reorder_cache(c, parents) for c in cache)
+    if isinstance(cache, dict):
+        return {k: _reorder_cache(c, parents) for k, c in cache.items()}
+    if callable(getattr(cache, "reorder", None)):
+        out = cache.reorder(parents)
+        return cache if out is None else out
+    if cache is None or isinstance(cache, int | float | str | bytes | bool) or hasattr(cache, "ndim"):
+        return cache
+    raise TypeError(
+        f"beam search cannot reorder a cache of type {type(cache).__name__}: give it a reorder(parents) "
+        "method, or pass reorder_cache=(cache, parents) -> cache"
+    )
+
+
+def _is_one_origin(x: Any) -> bool:
+    return len(x) == 3 and all(isinstance(v, int | float | np.number) for v in x)
+
+
+def _is_one_prefix(x: Any) -> bool:
+    if isinstance(x, Scene | TokenSequence):
+        return True
+    if hasattr(x, "ndim"):
+        return x.ndim == 1
+    return bool(len(x)) and isinstance(x[0], int | np.integer)
+
+
+def _repeat(x: Any, n: int, k: int, *, is_one: Callable[[Any], bool]) -> Any:
+    """A per-scene argument (one for all, or one per scene) as one per beam row."""
+    if x is None or is_one(x):
+        return x
+    if hasattr(x, "ndim") and x.ndim == 2:
+        x = list(x)
+    rows = list(x)
+    if len(rows) != n:
+        raise ValueError(f"one for every scene, or one per scene ({n}); got {len(rows)}")
+    return [r for r in rows for _ in range(k)]

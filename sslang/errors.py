@@ -53,10 +53,10 @@ class Diagnostic:
     def __str__(self) -> str:
         out = [f"{self.file}:{self.line}:{self.column}: {self.severity}: {self.message}"]
         if self.source_line:
-            text = self.source_line.rstrip("\r\n")
-            out.append("    " + text)
+            text, at = _excerpt(self.source_line.rstrip("\r\n"), max(self.column - 1, 0))
             # Keep tabs so the caret lines up under the same column.
-            pad = "".join(c if c == "\t" else " " for c in text[: max(self.column - 1, 0)])
+            pad = "".join(c if c == "\t" else " " for c in text[:at])
+            out.append("    " + text)
             out.append("    " + pad + "^")
         if self.hint:
             out.append("    " + self.hint)
@@ -72,6 +72,27 @@ class Diagnostic:
             "message": self.message,
             "hint": self.hint,
         }
+
+
+#: Source lines longer than this are shown as an excerpt around the caret.
+EXCERPT = 120
+
+
+def _excerpt(text: str, at: int) -> tuple[str, int]:
+    """``text`` cut to :data:`EXCERPT` characters around index ``at`` (``...`` marking the cuts),
+    and where ``at`` falls in the excerpt: a 40 KB line is not printed once per error.
+
+    >>> text, at = _excerpt("0123456789" * 30, 150)
+    >>> len(text), text[:6], text[at]
+    (126, '...012', '0')
+    """
+    if len(text) <= EXCERPT:
+        return text, at
+    start = min(max(0, at - EXCERPT // 2), len(text) - EXCERPT)
+    end = start + EXCERPT
+    head = "..." if start > 0 else ""
+    tail = "..." if end < len(text) else ""
+    return head + text[start:end] + tail, at - start + len(head)
 
 
 class SslangError(Exception):
@@ -96,8 +117,9 @@ class SceneError(_DiagnosticsError):
     """A scene file has errors; ``diagnostics`` holds all of them."""
 
 
-class TokenizeError(SslangError):
-    """A scene does not fit a tokenizer profile, or a token sequence is invalid."""
+class TokenizeError(_DiagnosticsError):
+    """A scene does not fit a tokenizer profile, or a token sequence is invalid; a value of a scene
+    read from a file that does not fit is located (``diagnostics``, in the reader's form)."""
 
 
 def suggest(word: str, candidates: Sequence[str]) -> str:

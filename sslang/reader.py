@@ -19,14 +19,17 @@ the rest is kept.
 
 from __future__ import annotations
 
+import os
 import re
 from bisect import bisect_left
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from itertools import chain, pairwise, repeat
 from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 
 from .catalog import extension_commands
@@ -38,7 +41,7 @@ from .values import WORD_PATTERN, Ident, Integer, Label, Real, Ref
 if TYPE_CHECKING:
     from .language import Language
 
-__all__ = ["Reader"]
+__all__ = ["MAX_ERRORS_PER_LINE", "MAX_FILE_BYTES", "Reader", "line_chunks", "read_scene_bytes"]
 
 
 @dataclass(frozen=True)
@@ -112,20 +115,90 @@ class Reader:
         self._fast = {name: _fast_line(decl) for name, decl in language.commands.items()}
 
     def read_file(self, path: str | Path, *, lenient: bool = False) -> Scene:
-        """Read a file. Undecodable bytes are an error at their line, not a traceback."""
-        p = Path(path)
-        data = p.read_bytes()
+        """Read a file. Undecodable bytes are an error at their line (a skipped line with
+        ``lenient``), not a traceback; a file over :data:`MAX_FILE_BYTES`, or one holding a NUL
+        byte (not text: ``/dev/zero``), is an error before it is read whole."""
+        return self.read_bytes(read_scene_bytes(path), str(path), lenient=lenient)
+
+    def read_bytes(self, data: bytes, filename: str = "<bytes>", *, lenient: bool = False) -> Scene:
+        """Read scene bytes (a file's, stdin's) as UTF-8; each line holding bytes that are not
+        UTF-8 is an error at its first such byte, or, with ``lenient``, skipped with a warning.
+
+        >>> from sslang import load_language
+        >>> r = load_language().reader
+        >>> s = r.read_bytes(b"# caf\\xe9\\nmake_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=1.0, b_y=0.0, "
+        ...                  b"b_z=0.0, height=2.5, thickness=0.0\\n", "a.ssl", lenient=True)
+        >>> len(s), str(s.warnings[0]).splitlines()[0]
+        (1, 'a.ssl:1:6: warning: the line is not UTF-8 text (byte 0xe9) (line skipped)')
+        """
         try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError as e:
-            line = data.count(b"\n", 0, e.start) + 1
-            col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
-            raise SceneError([Diagnostic(str(path), line, col, "the file is not UTF-8 text")]) from None
-        return self.read(text, str(path), lenient=lenient)
+            return self.read(data.decode("utf-8"), filename, lenient=lenient)
+        except UnicodeDecodeError:
+            pass
+        # Undecodable bytes become lone surrogates, one per byte, so that line and column
+        # numbers stay those of the file; the lines holding them are reported, not read.
+        return self._read(data.decode("utf-8", "surrogateescape"), filename, lenient, undecodable=True)
 
     def read(self, text: str, filename: str = "<string>", *, lenient: bool = False) -> Scene:
-        """Read scene text; raise SceneError with every diagnostic unless ``lenient``."""
+        """Read scene text; raise SceneError with every diagnostic unless ``lenient``.
+
+        Lines end with LF, CRLF or a lone CR (old Mac files).
+        """
+        return self._read(text, filename, lenient, undecodable=False)
+
+    def check_chunks(
+        self, chunks: Iterable[bytes], filename: str, *, lenient: bool = False
+    ) -> tuple[int, list[Diagnostic]]:
+        """Check a scene given as byte chunks that each end at a line end (:func:`line_chunks`),
+        as :meth:`read_bytes` would, without holding the scene: (entities kept, diagnostics).
+
+        Memory is that of one chunk and of the ids seen, not a multiple of the file.
+
+        >>> from sslang import load_language
+        >>> wall = b"make_wall, id=%d, a_x=0.0, a_y=0.0, a_z=0.0, b_x=1.0, b_y=0.0, b_z=0.0, height=2.5, "
+        >>> wall += b"thickness=0.0\\n"
+        >>> r = load_language().reader
+        >>> n, diags = r.check_chunks([wall % 0, wall % 1, wall % 0], "a.ssl")
+        >>> n, str(diags[0]).splitlines()[0]
+        (2, 'a.ssl:3:15: error: duplicate id 0: make_wall 0 is already defined on line 1')
+        """
+        state = _StreamCheck(self, filename, lenient)
+        first = 1
+        for data in chunks:
+            try:
+                text, undecodable = data.decode("utf-8"), False
+            except UnicodeDecodeError:
+                text, undecodable = data.decode("utf-8", "surrogateescape"), True
+            entities, groups, diags, _comments, lines, _nl = self._entities(text, filename, lenient, undecodable, first)
+            first += len(lines)
+            state.add(entities, groups, diags)
+        return state.finish()
+
+    def _read(self, text: str, filename: str, lenient: bool, undecodable: bool) -> Scene:
+        entities, groups, diags, comments, lines, final_newline = self._entities(text, filename, lenient, undecodable)
+        self._check_scene(entities, groups, filename, diags, lenient)
+        if lenient and comments:
+            comments = self._keep_pragmas_in_place(lines, entities, comments, filename, diags)
+        diags.sort(key=_diag_order)
+        if any(d.severity == "error" for d in diags):
+            raise SceneError(diags)
+        return Scene(
+            entities,
+            self.language,
+            final_newline=final_newline,
+            comments=[(bisect_left(entities, number, key=_line_of), text_) for number, text_ in comments],
+            filename=filename,
+            warnings=diags,
+        )
+
+    def _entities(
+        self, text: str, filename: str, lenient: bool, undecodable: bool, first_line: int = 1
+    ) -> tuple[list[Entity], dict[str, list[Entity]], list[Diagnostic], list[tuple[int, str]], list[str], bool]:
+        """The line passes: entities in file order, per command, diagnostics, comments, lines, and
+        whether the text ends with a line end. Line numbers start at ``first_line``."""
         fast = self._fast
+        if "\r" in text:
+            text = _LINE_END.sub("\n", text)
         lines = text.split("\n")
         final_newline = text.endswith("\n")
         if final_newline:
@@ -135,7 +208,15 @@ class Reader:
         comments: list[tuple[int, str]] = []  # (line number, text) until entities are placed
         # Pass 1, per line: only sort lines by their command word.
         buckets: dict[str, tuple[list[int], list[str]]] = {name: ([], []) for name in fast}
-        for number, line in enumerate(lines, 1):
+        for number, line in enumerate(lines, first_line):
+            if undecodable:
+                bad = _SURROGATE.search(line)
+                if bad is not None:
+                    byte = ord(bad.group()) - 0xDC00
+                    shown = _SURROGATE.sub("\ufffd", line)
+                    message = f"the line is not UTF-8 text (byte 0x{byte:02x})"
+                    diags.append(_diag(filename, number, bad.start() + 1, message, shown, lenient))
+                    continue
             bucket = buckets.get(line[: line.find(",")])
             if bucket is None:
                 e = self._general(line, number, filename, diags, comments, lenient)
@@ -152,20 +233,48 @@ class Reader:
             if numbers
         }
         entities = _in_file_order(groups, general)
-        for e in general:
-            groups.setdefault(e.decl.name, []).append(e)
-        self._check_scene(entities, groups, filename, diags, lenient)
-        diags.sort(key=_diag_order)
-        if any(d.severity == "error" for d in diags):
-            raise SceneError(diags)
-        return Scene(
-            entities,
-            self.language,
-            final_newline=final_newline,
-            comments=[(bisect_left(entities, number, key=_line_of), text_) for number, text_ in comments],
-            filename=filename,
-            warnings=diags,
+        if general:
+            touched = set()
+            for e in general:
+                groups.setdefault(e.decl.name, []).append(e)
+                touched.add(e.decl.name)
+            for name in touched:  # back in file order: "already defined on line N" names the first
+                groups[name].sort(key=_line_of)
+        return entities, groups, diags, comments, lines, final_newline
+
+    def _keep_pragmas_in_place(
+        self,
+        lines: list[str],
+        entities: list[Entity],
+        comments: list[tuple[int, str]],
+        filename: str,
+        diags: list[Diagnostic],
+    ) -> list[tuple[int, str]]:
+        """An ``# ext:`` comment after a line that lenient reading skipped is no pragma in the
+        source; written before the first entity it would become one (``fmt --lenient`` would write
+        a file meaning something else). Such a comment is kept as ``## ext: ...``, with a warning."""
+        first_code = next(
+            (n for n, line in enumerate(lines, 1) if line.strip() and not line.lstrip().startswith("#")),
+            len(lines) + 1,
         )
+        first_entity = entities[0].line if entities else len(lines) + 1
+        out = []
+        for number, text in comments:
+            if first_code < number < first_entity and _PRAGMA_TEXT.match(text):
+                diags.append(
+                    Diagnostic(
+                        filename,
+                        number,
+                        1,
+                        "this '# ext:' comment follows a skipped line, so it selects nothing; "
+                        "kept as '## ext:' so that it does not become the file's extension comment",
+                        lines[number - 1],
+                        "warning",
+                    )
+                )
+                text = "#" + text
+            out.append((number, text))
+        return out
 
     def _columns(
         self,
@@ -353,9 +462,18 @@ class Reader:
                 comments.append((number, comment))
             return None
         before = len(diags)
+        hidden = 0  # errors past MAX_ERRORS_PER_LINE, counted and not shown
+
+        def full() -> bool:
+            nonlocal hidden
+            if len(diags) - before < MAX_ERRORS_PER_LINE:
+                return False
+            hidden += 1
+            return True
 
         def err(col: int, message: str, hint: str = "") -> None:
-            diags.append(_diag(filename, number, col, message, raw, lenient, hint))
+            if not full():
+                diags.append(_diag(filename, number, col, message, raw, lenient, hint))
 
         lead = len(line) - len(line.lstrip())
         pieces = _split(line)  # [(text, start column 0-based)]
@@ -393,6 +511,8 @@ class Reader:
             key_col = at + len(key_text) - len(key_text.lstrip()) + 1
             value_col = at + len(key_text) + 1 + len(value_text) - len(value_text.lstrip()) + 1
             if key not in decl._index:
+                if full():
+                    continue
                 ext = extension_commands().get(f"{name}.{key}")
                 if ext is not None and ext not in self.language.extensions:
                     hint = f"{name} {key}= is declared by the extension '{ext}': select it with --ext {ext}"
@@ -420,6 +540,12 @@ class Reader:
                 continue
             values[i] = v
         missing = [p for i, p in enumerate(decl.params) if i not in given and not p.optional]
+        if missing and any(k != decl.params[i].key for i, (k, _col) in given.items()):
+            # The paper's form, with an alias (make_door's wall_id=): a reference that may be "none"
+            # and is left out takes its none value (wall1_id=-1), and is written out by fmt.
+            for p in [p for p in missing if isinstance(p.type, Ref) and p.type.none is not None]:
+                values[decl.index(p.key)] = p.type.none
+                missing.remove(p)
         if missing:
             shown = ", ".join(f"{p.key}={p.type.placeholder()}" for p in missing[:3])
             more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
@@ -427,6 +553,17 @@ class Reader:
                 len(line.rstrip()) + 1,
                 f"{name} is missing {shown}{more}",
                 f"{name} expects " + ", ".join(f"{p.key}=" for p in decl.params if not p.optional),
+            )
+        if hidden:
+            diags.append(
+                Diagnostic(
+                    filename,
+                    number,
+                    len(raw) + 1,  # sorts after the errors shown
+                    f"{hidden} more error(s) on this line not shown",
+                    raw,
+                    "warning" if lenient else "error",
+                )
             )
         if len(diags) != before:
             return None  # the line's own problems are reported; in lenient mode it is skipped
@@ -480,6 +617,205 @@ class Reader:
             )
             return
         diags.append(_diag(filename, number, 1, "syntax error", raw, lenient))
+
+
+#: Errors shown per line; the rest are counted ("N more error(s) on this line not shown").
+MAX_ERRORS_PER_LINE = 10
+#: The largest scene file read (bytes); larger files are an error, not a MemoryError.
+MAX_FILE_BYTES = 1 << 30
+
+_LINE_END = re.compile(r"\r\n?")
+_PRAGMA_TEXT = re.compile(r"\s*ext:")  # a comment's text after '#' that reads as an '# ext:' pragma
+_SURROGATE = re.compile("[\udc80-\udcff]")
+
+
+def read_scene_bytes(path: str | Path, limit: int | None = None) -> bytes:
+    """The bytes of a scene file, read in chunks: SceneError for a file over ``limit`` bytes
+    (:data:`MAX_FILE_BYTES`) or holding a NUL byte (no scene file does; ``/dev/zero`` is one),
+    found before more than a chunk past either is read. OSError as ``open`` raises it.
+
+    >>> try:
+    ...     read_scene_bytes("/dev/zero")
+    ... except SceneError as e:
+    ...     print(e)
+    /dev/zero:1:1: error: a NUL byte: this is not a scene file (scene files are text)
+    """
+    cap = MAX_FILE_BYTES if limit is None else limit
+    chunks: list[bytes] = []
+    size = 0
+    with open(path, "rb") as fh:
+        while True:
+            chunk = fh.read(1 << 20)
+            if not chunk:
+                break
+            nul = chunk.find(b"\0")
+            if nul >= 0:
+                data = b"".join(chunks) + chunk
+                at, col = _line_col(data, len(data) - len(chunk) + nul)
+                raise SceneError(
+                    [Diagnostic(str(path), at, col, "a NUL byte: this is not a scene file (scene files are text)")]
+                )
+            size += len(chunk)
+            if size > cap:
+                raise SceneError(
+                    [
+                        Diagnostic(
+                            str(path),
+                            1,
+                            1,
+                            f"the file is larger than {_bytes(cap)}, the most sslang reads as one scene",
+                        )
+                    ]
+                )
+            chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _bytes(n: int) -> str:
+    for unit, size in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= size:
+            return f"{n / size:g} {unit}"
+    return f"{n} bytes"
+
+
+class _StreamCheck:
+    """The scene checks of :meth:`Reader._check_scene` (duplicate ids, dangling references) over
+    a scene read chunk by chunk. Only the ids seen are kept, with the line of each, as sorted
+    int64 arrays (16 bytes an entity); a reference to an id not seen yet waits for the end."""
+
+    def __init__(self, reader: Reader, filename: str, lenient: bool):
+        self.fast = reader._fast
+        self.filename = filename
+        self.lenient = lenient
+        empty = np.zeros(0, dtype=np.int64)
+        self.ids: dict[str, tuple[np.ndarray, np.ndarray]] = {name: (empty, empty) for name in self.fast}
+        self.pending: list[tuple[str, int, object, int, int, str]] = []  # (command, param, value, line, col, source)
+        self.diags: list[Diagnostic] = []
+        self.total = 0
+        self.dropped: set[int] = set()  # lines of the entities a scene check drops (each once)
+
+    def add(self, entities: list[Entity], groups: dict[str, list[Entity]], diags: list[Diagnostic]) -> None:
+        self.diags.extend(diags)
+        for name, group in groups.items():
+            f = self.fast[name]
+            if f.ident < 0 or not group:
+                continue
+            key = f.decl.params[f.ident].key
+            values = _int_array([e.values[f.ident] for e in group])
+            lines = np.array([e.line for e in group], dtype=np.int64)
+            seen, seen_lines = self.ids[name]
+            uniq, first = np.unique(values, return_index=True)  # first: file order within the chunk
+            at = np.minimum(np.searchsorted(seen, values), max(len(seen) - 1, 0))
+            before = (seen[at] == values) if len(seen) else np.zeros(len(values), dtype=bool)
+            repeat = np.ones(len(values), dtype=bool)
+            repeat[first] = False
+            for r in np.flatnonzero(before | repeat):
+                e, v = group[r], int(values[r])
+                line0 = int(seen_lines[at[r]]) if before[r] else int(lines[first[np.searchsorted(uniq, v)]])
+                line, c = e.position(key)
+                message = f"duplicate id {v}: {name} {v} is already defined on line {line0}"
+                self.diags.append(_diag(self.filename, line, c, message, e.source, self.lenient))
+                self.dropped.add(e.line)
+            new = ~before[first]
+            merged = np.concatenate([seen, uniq[new]])
+            order = np.argsort(merged, kind="stable")
+            self.ids[name] = (merged[order], np.concatenate([seen_lines, lines[first][new]])[order])
+        for name, group in groups.items():
+            for i, target, none in self.fast[name].refs:
+                if not group:
+                    continue
+                known = self.ids[target][0]
+                values = _int_array([e.values[i] for e in group])
+                at = np.minimum(np.searchsorted(known, values), max(len(known) - 1, 0))
+                found = (known[at] == values) if len(known) else np.zeros(len(values), dtype=bool)
+                key = self.fast[name].decl.params[i].key
+                for r in np.flatnonzero(~found):
+                    e = group[r]
+                    if e.values[i] != none:
+                        line, c = e.position(key)
+                        self.pending.append((name, i, e.values[i], line, c, e.source))
+        self.total += len(entities)
+
+    def finish(self) -> tuple[int, list[Diagnostic]]:
+        for name, i, v, line, c, source in self.pending:
+            _, target, none = next(r for r in self.fast[name].refs if r[0] == i)
+            known = self.ids[target][0]
+            k = int(np.searchsorted(known, v))  # type: ignore[call-overload]
+            if k < len(known) and known[k] == v:
+                continue
+            key = self.fast[name].decl.params[i].key
+            have = known.tolist()
+            hint = f"{target} ids here: {_ranges(have)}" if have else f"the scene has no {target}"
+            if none is not None:
+                hint += f"; {none} means none"
+            message = f"{name} {key}={v}: no {target} with id {v}"
+            self.diags.append(_diag(self.filename, line, c, message, source, self.lenient, hint))
+            self.dropped.add(line)
+        self.diags.sort(key=_diag_order)
+        return self.total - len(self.dropped), self.diags
+
+
+def _int_array(values: list) -> np.ndarray:
+    """Ids as int64, or as Python ints (an object array) when one does not fit: ids are unbounded."""
+    try:
+        return np.array(values, dtype=np.int64)
+    except OverflowError:
+        return np.array(values, dtype=object)
+
+
+def line_chunks(path: str | Path, size: int = 1 << 20, limit: int | None = None) -> Iterator[bytes]:
+    """A file's bytes in chunks of about ``size`` that end at a line end (the last one may not), for
+    :meth:`Reader.check_chunks`. A NUL byte (not text), or more than ``limit`` bytes from a file
+    that is not a regular one (a device, a pipe; :data:`MAX_FILE_BYTES`), is a SceneError.
+
+    >>> import tempfile, pathlib
+    >>> f = pathlib.Path(tempfile.mkdtemp()) / "s.ssl"
+    >>> _ = f.write_bytes(b"a\\nbb\\nccc")
+    >>> list(line_chunks(f, size=3))
+    [b'a\\n', b'bb\\n', b'ccc']
+    """
+    cap = MAX_FILE_BYTES if limit is None else limit
+    with open(path, "rb") as fh:
+        regular = os.path.isfile(path)
+        rest = b""
+        total = 0
+        line = 1
+        while True:
+            block = fh.read(size)
+            total += len(block)
+            if not regular and total > cap:
+                raise SceneError([Diagnostic(str(path), 1, 1, f"the input is larger than {_bytes(cap)}")])
+            if block.find(b"\0") >= 0:
+                data = rest + block  # rest starts a line
+                at, col = _line_col(data, data.find(b"\0"), line)
+                raise SceneError(
+                    [Diagnostic(str(path), at, col, "a NUL byte: this is not a scene file (scene files are text)")]
+                )
+            if not block:
+                if rest:
+                    yield rest
+                return
+            data = rest + block
+            # Cut after the last line end: LF, or a lone CR (old Mac files) whose next byte is here
+            # and is not LF, so that a CRLF is never split in two line ends.
+            cut = max(data.rfind(b"\n"), data.rfind(b"\r", 0, len(data) - 1)) + 1
+            if cut and data[cut - 1 : cut] == b"\r" and data[cut : cut + 1] == b"\n":
+                cut += 1
+            if cut == 0:  # no line end yet: keep reading
+                rest = data
+                continue
+            line += len(_EOL.findall(data, 0, cut))
+            rest = data[cut:]
+            yield data[:cut]
+
+
+_EOL = re.compile(rb"\r\n|\r|\n")
+
+
+def _line_col(data: bytes, index: int, first_line: int = 1) -> tuple[int, int]:
+    """(line, column), 1-based, of byte ``index`` of ``data`` (which starts line ``first_line``)."""
+    ends = [m.end() for m in _EOL.finditer(data, 0, index)]
+    return first_line + len(ends), index - (ends[-1] if ends else 0) + 1
 
 
 _line_of = attrgetter("line")

@@ -246,6 +246,22 @@ class Scene:
         """The same scene (language, newline convention) with other entities."""
         return Scene(entities, self.language, final_newline=self.final_newline, filename=self.filename)
 
+    def transformed(self, yaw: float = 0.0, translation: Sequence[float] = (0.0, 0.0, 0.0)) -> Scene:
+        """The scene rotated by ``yaw`` (radians, about the z axis through the origin), then translated;
+        derived from the declarations (see :mod:`sslang.transform`). A command that cannot follow the
+        transform is an SslangError naming it.
+
+        >>> from sslang import load_language
+        >>> scene = load_language().read("make_bbox, id=3000, class=bed, position_x=1.0, position_y=0.0, "
+        ...                              "position_z=0.3, angle_z=0.0, scale_x=2.0, scale_y=1.6, scale_z=0.6")
+        >>> box = scene.transformed(yaw=0.5, translation=(0.0, 1.0, 0.0))[0]
+        >>> round(box["angle_z"], 6), round(box["position_y"], 6), box["scale_x"]
+        (0.5, 1.479426, 2.0)
+        """
+        from .transform import transform_scene
+
+        return transform_scene(self, yaw, translation)
+
     def write(self) -> str:
         """The scene as text (see :func:`sslang.writer.write_scene`)."""
         return write_scene(self)

@@ -42,7 +42,7 @@ import numpy as np
 
 from .catalog import base_commands
 from .declarations import CommandDecl, Param
-from .errors import TokenizeError
+from .errors import Diagnostic, TokenizeError
 from .scene import Entity, Scene
 from .values import Boolean, Enum, Ident, Integer, Label, Real, Ref
 
@@ -138,6 +138,26 @@ class Tokenizer:
         """Tokens of one entity including its PART."""
         return 2 + len(self.fields[command])
 
+    def check_commands(self, scene: Scene) -> None:
+        """TokenizeError naming the first entity whose command this tokenizer's language does not
+        declare as the scene does (never a silent drop: select the extension that declares it)."""
+        if scene.language is self.language:
+            return
+        mine = self.language.commands
+        seen: set[int] = set()
+        for e in scene.entities:
+            if id(e.decl) in seen:
+                continue
+            d = mine.get(e.decl.name)
+            if d is None or d.keys != e.decl.keys:
+                what = "does not declare" if d is None else "declares other parameters for"
+                ext = f" (from extension '{e.decl.extension}')" if e.decl.extension else ""
+                raise TokenizeError(
+                    f"{scene.filename}: {_where(e)}: the {self.profile} tokenizer's language {what} "
+                    f"{e.decl.name}{ext}; select the extension with --ext or a '# ext:' comment"
+                )
+            seen.add(id(e.decl))
+
     def check_length(self, n: int, what: str) -> None:
         """TokenizeError when ``n`` tokens (of ``what``, for the message) exceed ``max_length``."""
         if n > self.max_length:
@@ -152,9 +172,9 @@ class Tokenizer:
         """Tokens (up to STOP; PAD after is ignored) → Scene. TokenizeError on an invalid sequence."""
         raise NotImplementedError
 
-    def decode_value(self, f: Field, token: int) -> object:
-        """The value one token of field ``f`` stands for (references: the ordinal, or None for NONE);
-        TokenizeError when the token does not decode."""
+    def decode_value(self, f: Field, token: int, origin: Sequence[float] | None = None) -> object:
+        """The value one token of field ``f`` stands for (references: the ordinal, or None for NONE),
+        coordinates shifted by ``origin`` as ``detokenize`` does; TokenizeError when it does not decode."""
         raise NotImplementedError
 
     def tokenize_batch(
@@ -303,7 +323,8 @@ class NativeTokenizer(Tokenizer):
         return sorted(scene.entities, key=lambda e: rank[e.decl.name])
 
     def tokenize(self, scene: Scene, origin: Sequence[float] | None = None) -> TokenSequence:
-        o = (0.0, 0.0, 0.0) if origin is None else tuple(float(v) for v in origin)
+        self.check_commands(scene)
+        o = (0.0, 0.0, 0.0) if origin is None else checked_origin(origin)
         axis = {"x": o[0], "y": o[1], "z": o[2]}
         entities = self.ordered(scene)
         total = 2 + sum(self.entity_length(e.decl.name) for e in entities)
@@ -312,17 +333,20 @@ class NativeTokenizer(Tokenizer):
         slots = [self.start_slot]
         # Ordinal of every emitted entity id, per command (references point back).
         ordinals: dict[str, dict[object, int]] = {}
-        for e in entities:
-            name = e.decl.name
-            toks += [PART, self.command_token[name]]
-            slots += [self.part_slot, self.command_slot[name]]
-            for f in self.fields[name]:
-                v = e[f.key]
-                toks.append(self._encode(f, v, e, axis, ordinals))
-                slots.append(f.slot)
-            if e.decl.ident is not None:
-                table = ordinals.setdefault(name, {})
-                table.setdefault(e.id, len(table))
+        try:
+            for e in entities:
+                name = e.decl.name
+                toks += [PART, self.command_token[name]]
+                slots += [self.part_slot, self.command_slot[name]]
+                for f in self.fields[name]:
+                    v = e[f.key]
+                    toks.append(self._encode(f, v, e, axis, ordinals))
+                    slots.append(f.slot)
+                if e.decl.ident is not None:
+                    table = ordinals.setdefault(name, {})
+                    table.setdefault(e.id, len(table))
+        except TokenizeError as err:
+            raise _located(scene, err) from None
         toks.append(STOP)
         slots.append(self.stop_slot)
         return TokenSequence(np.array(toks, dtype=np.int32), np.array(slots, dtype=np.int32), o)  # type: ignore[arg-type]
@@ -331,13 +355,15 @@ class NativeTokenizer(Tokenizer):
         t = f.param.type  # type: ignore[union-attr]
         if f.kind == "real":
             x = float(v) - axis.get(t.axis, 0.0)  # type: ignore[arg-type, attr-defined]
-            b = math.floor((x - t.min) / t.resolution + 0.5)  # type: ignore[attr-defined]
-            if not 0 <= b < f.size:
-                raise TokenizeError(
-                    f"{_where(e)}: {f.key}={v} does not fit {t.describe()}"  # type: ignore[union-attr]
-                    + (" after the origin shift" if t.axis and axis.get(t.axis) else "")  # type: ignore[attr-defined]
+            q = (x - t.min) / t.resolution + 0.5  # type: ignore[attr-defined]
+            if not 0 <= q < f.size:  # (nan and ±inf included)
+                raise _range_error(
+                    e,
+                    f.key,
+                    f"{f.key}={v} does not fit {t.describe()}"  # type: ignore[union-attr]
+                    + (" after the origin shift" if t.axis and axis.get(t.axis) else ""),  # type: ignore[attr-defined]
                 )
-            return f.first_token + b
+            return f.first_token + min(math.floor(q), f.size - 1)
         if f.kind == "ref":
             if v == t.none:  # type: ignore[attr-defined]
                 return self.NONE
@@ -354,7 +380,7 @@ class NativeTokenizer(Tokenizer):
         return f.first_token + t.vocabulary.index(v)  # type: ignore[attr-defined]
 
     def detokenize(self, tokens: Sequence[int] | np.ndarray, origin: Sequence[float] | None = None) -> Scene:
-        o = (0.0, 0.0, 0.0) if origin is None else tuple(float(v) for v in origin)
+        o = (0.0, 0.0, 0.0) if origin is None else checked_origin(origin)
         axis = {"x": o[0], "y": o[1], "z": o[2]}
         entities: list[Entity] = []
         ids: dict[str, list[int]] = {}
@@ -373,14 +399,15 @@ class NativeTokenizer(Tokenizer):
             entities.append(Entity(decl, out))
         return Scene(entities, self.language, filename="<tokens>")
 
-    def decode_value(self, f: Field, token: int) -> object:
+    def decode_value(self, f: Field, token: int, origin: Sequence[float] | None = None) -> object:
         if f.kind == "ref" and token == self.NONE and f.none_token is not None:
             return None
         if not f.first_token <= token < f.first_token + f.size:
             raise TokenizeError(f"{f.describe()}; got {token}")
         if f.kind == "ref":
             return token - f.first_token
-        return self._decode(f, token, 0, {}, {})
+        axis = {} if origin is None else dict(zip("xyz", checked_origin(origin), strict=True))
+        return self._decode(f, token, 0, axis, {})
 
     def _decode(self, f: Field, v: int, pos: int, axis: dict[str, float], ids: dict[str, list[int]]) -> object:
         t = f.param.type  # type: ignore[union-attr]
@@ -406,6 +433,48 @@ class NativeTokenizer(Tokenizer):
         return t.vocabulary[b]  # type: ignore[attr-defined]
 
 
+#: The largest origin coordinate (m) a tokenizer takes: beyond it every shifted value overflows.
+MAX_ORIGIN = 1e9
+
+
+def checked_origin(origin: Sequence[float]) -> tuple[float, float, float]:
+    """An origin as three finite floats within ±MAX_ORIGIN; TokenizeError otherwise (not a crash in
+    quantizing: ``nan``, ``inf`` and ``1e308`` are refused here).
+
+    >>> checked_origin(("1", 2, 3.5))
+    (1.0, 2.0, 3.5)
+    >>> checked_origin((float("nan"), 0, 0))
+    Traceback (most recent call last):
+    ...
+    sslang.errors.TokenizeError: the origin must be three finite numbers within ±1e+09 m (got nan, 0, 0)
+    """
+    try:
+        xyz = tuple(float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise TokenizeError(f"the origin must be three numbers (got {origin!r})") from None
+    if len(xyz) != 3 or not all(math.isfinite(v) and abs(v) <= MAX_ORIGIN for v in xyz):
+        got = ", ".join(f"{v:g}" for v in xyz)
+        raise TokenizeError(f"the origin must be three finite numbers within ±{MAX_ORIGIN:g} m (got {got})")
+    return xyz  # type: ignore[return-value]
+
+
+def _range_error(e: Entity, key: str, detail: str) -> TokenizeError:
+    """A value of ``e`` that does not fit the profile; :func:`_located` adds file, column and caret."""
+    err = TokenizeError(f"{_where(e)}: {detail}")
+    err.entity, err.key = e, key  # type: ignore[attr-defined]
+    return err
+
+
+def _located(scene: Scene, err: TokenizeError) -> TokenizeError:
+    """``err`` in the reader's form (FILE:LINE:COL, the line, a caret under the value) when it
+    names an entity that was read from a file."""
+    e = getattr(err, "entity", None)
+    if e is None or not e.line or not e.source:
+        return err
+    line, col = e.position(err.key)  # type: ignore[attr-defined]
+    return TokenizeError([Diagnostic(scene.filename, line, col, str(err), e.source)])
+
+
 def _where(e: Entity) -> str:
     ident = f" {e.id}" if e.id is not None else ""
     line = f" (line {e.line})" if e.line else ""
@@ -428,6 +497,22 @@ ASE_BASE_COMMANDS = ("make_wall", "make_door", "make_window", "make_bbox")
 def _is_id_param(key: str) -> bool:
     # The release skips "id" and every key containing "_id".
     return key == "id" or "_id" in key
+
+
+def _ase_inexpressible(decl: CommandDecl) -> str:
+    """Why the release's format cannot carry a command ("" when it can). Ids and references are
+    not tokenized: detokenizing numbers entities again and names the wall nearest to the entity
+    (wall references) or the box before it (``make_bbox`` references), as the release does."""
+    for p in decl.params:
+        t = p.type
+        if isinstance(t, Ref):
+            if t.command not in ("make_wall", "make_bbox"):
+                return f"its reference {p.key} to {t.command} has no ase form (only make_wall and make_bbox)"
+            if t.command == "make_wall" and decl.param("position_x") is None and decl.param("pos_x") is None:
+                return f"its wall reference {p.key} is found again from position_x/y or pos_x/y, which it lacks"
+        elif _is_id_param(p.key) and not isinstance(t, Ident):
+            return f"the release drops every key containing '_id', and {p.key} is not a reference"
+    return ""
 
 
 class AseTokenizer(Tokenizer):
@@ -486,13 +571,18 @@ class AseTokenizer(Tokenizer):
             add_types(c, [k for k in language.commands[c].keys if k not in released[c].keys])
         for c in order[len(base) :]:
             add_types(c, language.commands[c].keys)
+        #: commands the release's format cannot carry, and why (tokenizing one is an error naming it)
+        self.inexpressible: dict[str, str] = {}
         for k, c in enumerate(order):
             self.command_token[c] = self.NUM + 1 + k
             self.command_slot[c] = self.command_type
             decl = language.commands[c]
+            why = _ase_inexpressible(decl)
+            if why:
+                self.inexpressible[c] = why
             fields = []
             for p in decl.params:
-                if _is_id_param(p.key):
+                if _is_id_param(p.key) or isinstance(p.type, Ident | Ref):
                     continue
                 # Each field spans exactly the tokens that decode: all bins for reals,
                 # the values of an enumeration, the class list, the integers in range.
@@ -565,20 +655,30 @@ class AseTokenizer(Tokenizer):
         return tuple(0.0 if math.isinf(v) else v for v in lo)  # type: ignore[return-value]
 
     def tokenize(self, scene: Scene, origin: Sequence[float] | None = None) -> TokenSequence:
-        o = self.default_origin(scene) if origin is None else tuple(float(v) for v in origin)
+        self.check_commands(scene)
+        for e in scene.entities:
+            why = self.inexpressible.get(e.decl.name)
+            if why:
+                raise TokenizeError(
+                    f"{scene.filename}: {_where(e)}: the ase profile cannot express {e.decl.name}: {why}"
+                )
+        o = self.default_origin(scene) if origin is None else checked_origin(origin)
         entities = self.canonical(scene)
         total = 2 + sum(self.entity_length(e.decl.name) for e in entities)
         self.check_length(total, f"{scene.filename} ({len(entities)} entities)")
         neg = np.float32(0.0) - np.asarray(o, dtype=np.float32)  # the release translates by -min in float32
         toks = [START]
         slots = [self.start_slot]
-        for e in entities:
-            name = e.decl.name
-            toks += [PART, self.command_token[name]]
-            slots += [self.part_slot, self.command_type]
-            for f in self.fields[name]:
-                toks.append(self.NUM + self._bin(f, e, neg))
-                slots.append(f.slot)
+        try:
+            for e in entities:
+                name = e.decl.name
+                toks += [PART, self.command_token[name]]
+                slots += [self.part_slot, self.command_type]
+                for f in self.fields[name]:
+                    toks.append(self.NUM + self._bin(f, e, neg))
+                    slots.append(f.slot)
+        except TokenizeError as err:
+            raise _located(scene, err) from None
         toks.append(STOP)
         slots.append(self.stop_slot)
         return TokenSequence(np.array(toks, dtype=np.int32), np.array(slots, dtype=np.int32), o)  # type: ignore[arg-type]
@@ -599,13 +699,14 @@ class AseTokenizer(Tokenizer):
                 q = (shifted - np.float32(lo)) / np.float32(hi - lo) * np.float32(self.num_bins)
             else:
                 q = (x - lo) / (hi - lo) * self.num_bins
-            b = int(q)
-            if x < lo or b >= self.num_bins:
-                raise TokenizeError(
-                    f"{_where(e)}: {f.key}={v} is outside the ase range [{lo:g}, {hi:g}]"
-                    + (" after the origin shift (set --origin to the point cloud's minimum corner)" if t.axis else "")
+            if not (x >= lo and 0 <= q < self.num_bins):  # (nan and ±inf included)
+                raise _range_error(
+                    e,
+                    f.key,
+                    f"{f.key}={v} is outside the ase range [{lo:g}, {hi:g}]"
+                    + (" after the origin shift (set --origin to the point cloud's minimum corner)" if t.axis else ""),
                 )
-            return b
+            return int(q)
         if isinstance(t, Label):
             if v not in self.classes:
                 raise TokenizeError(f"{_where(e)}: class '{v}' is not in the ase class list")
@@ -614,11 +715,11 @@ class AseTokenizer(Tokenizer):
             return t.values.index(t.format(v))
         b = int(v)  # type: ignore[call-overload]
         if not 0 <= b < self.num_bins:
-            raise TokenizeError(f"{_where(e)}: {f.key}={v} is outside [0, {self.num_bins})")
+            raise _range_error(e, f.key, f"{f.key}={v} is outside [0, {self.num_bins})")
         return b
 
     def detokenize(self, tokens: Sequence[int] | np.ndarray, origin: Sequence[float] | None = None) -> Scene:
-        o = np.asarray((0.0, 0.0, 0.0) if origin is None else origin, dtype=np.float32)
+        o = np.asarray((0.0, 0.0, 0.0) if origin is None else checked_origin(origin), dtype=np.float32)
         ids = {"make_wall": 0, "make_door": 1000, "make_window": 2000, "make_bbox": 3000}
         entities: list[Entity] = []
         walls: list[Entity] = []
@@ -643,10 +744,11 @@ class AseTokenizer(Tokenizer):
                 walls.append(entities[-1])
         return Scene(self._assign_refs(entities, walls, ids), self.language, final_newline=False, filename="<tokens>")
 
-    def decode_value(self, f: Field, token: int) -> object:
+    def decode_value(self, f: Field, token: int, origin: Sequence[float] | None = None) -> object:
         if not f.first_token <= token < f.first_token + f.size:
             raise TokenizeError(f"{f.describe()}; got {token}")
-        return self._unbin(f.param, token - self.NUM, np.zeros(3, dtype=np.float32))  # type: ignore[arg-type]
+        o = np.zeros(3, dtype=np.float32) if origin is None else np.asarray(checked_origin(origin), dtype=np.float32)
+        return self._unbin(f.param, token - self.NUM, o)  # type: ignore[arg-type]
 
     def _unbin(self, p: Param, b: int, o: np.ndarray) -> object:
         t = p.type

@@ -21,8 +21,10 @@ from sslang.ase import (
 )
 from sslang.synth.raycast import RayCaster, embree_available
 from sslang.synth.sampler import scene_rng
-from sslang.synth.simulate import simulate_points
-from sslang.synth.walk import rooms_of, walkthrough
+from sslang.synth.scan import scan_folder
+from sslang.synth.simulate import APARTMENT_SIM, simulate_points
+from sslang.synth.stats import dataset_stats
+from sslang.synth.walk import APARTMENT_WALK, rooms_of, walkthrough
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SCENE_0 = SHARED / "fixtures" / "ase" / "scene_0"
@@ -54,12 +56,33 @@ def test_trajectory_round_trips_ase_bytes(tmp_path):
 @pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
 def test_ase_ground_truth_can_be_walked_and_observed():
     scene = load_language().read_file(SCENE_0 / "ase_scene_language.txt")
-    t = walkthrough(scene, np.random.default_rng(0))
+    t = walkthrough(scene, np.random.default_rng(0), APARTMENT_WALK)  # the loop walk visits every room
     from shapely import contains_xy
 
     assert all(contains_xy(p, t.positions[:, 0], t.positions[:, 1]).any() for p, _ in rooms_of(scene))
-    cloud = simulate_points(scene, t, scene_rng(0, 0, 3)).filtered()
+    cloud = simulate_points(scene, t, scene_rng(0, 0, 3), APARTMENT_SIM).filtered()
     assert len(cloud) > 20_000
+
+
+@needs_scene_0
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
+def test_the_real_scene_scanned_along_its_real_trajectory(tmp_path):
+    # how the shipped model is evaluated: real ground truth, real walk, our ase scanner
+    out = scan_folder(SCENE_0, tmp_path / "scan")
+    assert (out / "trajectory.csv").read_bytes() == (SCENE_0 / "trajectory.csv").read_bytes()
+    st = dataset_stats([out])
+    # the real walk, measured on the RGB camera's axis (reference: median pitch -19°, 1.39 m/s)
+    assert -22 <= st["view pitch (°, per frame)"].median <= -16
+    assert 1.2 <= st["speed (m/s, per frame)"].median <= 1.5
+    assert st["view off the walking direction (°, per moving frame)"].median < 10
+    # closed exterior doors hold points, the interior doorway none; density falls with distance
+    assert st["share of exterior doors filled (≥ 0.5× wall density)"].mean >= 0.5
+    assert st["interior door fill (× wall density)"].median < 0.2
+    near, far = st["wall density at 0.5 m from the walk"].median, st["wall density at 3 m from the walk"].median
+    assert near >= 2 * far
+    assert 0.5 <= st["filter pass share"].mean < 1.0
+    for axis in "xyz":  # the filtered cloud's min corner stays at the ground truth's
+        assert abs(st[f"filtered min corner − ground truth's, {axis} (m)"].median) <= 0.12
 
 
 def test_points_round_trip_columns_by_name_and_the_confidence_filter(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -325,3 +326,107 @@ def test_real_files_compile(path):
     assert walls and all(closed(m.nodes[n]) for n in walls)
     u = m.mesh()
     assert u.is_watertight and u.volume > 0
+
+
+# -- issue 14: valid scenes refused or entities lost --------------------------------------------
+
+
+@pytest.mark.parametrize("angle", [0.3, 1.5708, -1.5708, 0.0, math.pi / 2, 2.0])
+def test_wireframe_boxes_are_watertight_at_any_angle(angle):
+    text = (
+        f"make_bbox, id=3000, class=bed, position_x=7.6, position_y=2.0, position_z=0.3, angle_z={angle}, "
+        "scale_x=2.0, scale_y=1.6, scale_z=0.6"
+    )
+    wire = compiled(text, bbox_style="wireframe").nodes["bbox_3000"]
+    assert closed(wire) and wire.genus == 5
+    assert not check_watertight({"w": (wire.vertices, wire.faces)})
+
+
+def test_the_apartment_compiles_with_wireframe_boxes():
+    scene = sslang.load_language().read_file(ROOT / "examples" / "apartment.ssl")
+    model = compile_scene(scene, CompileOptions(bbox_style="wireframe"))
+    boxes = [n for n in model.nodes if n.startswith("bbox_")]
+    assert len(boxes) == len(scene.of("make_bbox")) and all(closed(model.nodes[b]) for b in boxes)
+
+
+def test_a_thick_wall_with_a_wide_door_at_its_end():
+    text = (
+        "make_wall, id=0, a_x=0.2, a_y=0.060277045330972, a_z=0.0, b_x=-5.48, b_y=-3.197, b_z=0.0, height=2.7, "
+        "thickness=25.6\n"
+        "make_door, id=1003, wall0_id=0, wall1_id=-1, position_x=0.2, position_y=0.060277045330972, "
+        "position_z=1.5, width=13.095381, height=25.6"
+    )
+    model = compile_scene(sslang.load_language().read(text, "t.ssl"))
+    meshes = {n: (node.vertices, node.faces) for n, node in model.nodes.items()}
+    assert not check_watertight(meshes)
+    # the wall is there (what the door leaves of it), or named in a warning: never silently gone
+    assert "wall_0" in model.nodes or any("wall_0" in d.message for d in model.warnings)
+
+
+STAIRS = ROOT / "examples" / "stairs" / "stairs.lark"
+
+
+@pytest.mark.parametrize("x", [-1.5, -0.7, -3.25, -10.1, -0.05, 1.5, 4.2])
+@pytest.mark.parametrize("angle", [0.0, 0.3, -2.0])
+def test_stairs_compile_at_negative_x(x, angle):
+    """Touching boxes share their faces exactly: the box faces are snapped, not centre and size apart
+    (centre ± size/2 rounded differently for two steps left faces an ulp apart, on one sign of x)."""
+    lang = sslang.load_language([str(STAIRS)])
+    text = (
+        f"make_stairs, id=6000, position_x={x}, position_y=2.0, position_z=0.0, angle_z={angle}, width=1.0, "
+        "run=4.0, rise=2.7, steps=15"
+    )
+    node = compile_scene(lang.read(text, "s.ssl")).nodes["stairs_6000"]
+    assert closed(node) and not check_watertight({"s": (node.vertices, node.faces)})
+
+
+def test_touching_boxes_share_their_faces_bit_for_bit():
+    from sslang.mesh.geometry import box, box_faces, yaw_matrix
+
+    run = 4.0 / 15
+    for x0 in (-1.5, 1.5, -7.3):
+        for a in (0.0, 0.3):
+            ux, uy = math.cos(a), math.sin(a)
+            steps = [
+                box((x0 + ux * (k + 0.5) * run, 2.0 + uy * (k + 0.5) * run, 0.5), (run, 1.0, 1.0), yaw_matrix(a))
+                for k in range(15)
+            ]
+            for left, right in itertools.pairwise(steps):
+                assert box_faces(left)[1][0] == box_faces(right)[0][0]
+
+
+def test_an_opening_whose_only_host_wall_is_zero_length_is_named():
+    text = (
+        "make_wall, id=0, a_x=1.0, a_y=1.0, a_z=0.0, b_x=1.0, b_y=1.0, b_z=0.0, height=2.7, thickness=0.0\n"
+        "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=1.0, position_z=1.0, "
+        "width=0.9, height=2.0\n"
+        "make_window, id=2000, wall0_id=0, wall1_id=0, position_x=1.0, position_y=1.0, position_z=1.5, "
+        "width=0.9, height=1.0"
+    )
+    model = compiled(text)
+    assert model.nodes == {}
+    msgs = [str(d) for d in model.warnings]
+    assert any(m.startswith("test.ssl:2:30: warning: door_1000: its host wall 0 is zero-length") for m in msgs)
+    assert any("window_2000: its host wall 0 is zero-length" in m for m in msgs)
+
+
+def test_compile_of_a_scene_without_solids_is_a_message_not_a_trimesh_error(tmp_path):
+    for text in ("", wall(0, 0.0, 0.0, 0.0, 0.0)):
+        model = compiled(text)
+        for suffix in ("glb", "obj", "ply", "stl"):
+            with pytest.raises(SslangError, match="nothing to write"):
+                model.export(tmp_path / f"x.{suffix}")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("x0", [-49.0, 0.0, 45.0])
+@pytest.mark.parametrize("gap", [1e-6, 3e-6, 5e-5])
+def test_a_sliver_left_by_an_opening_is_skipped_by_name_wherever_it_lies(x0, gap):
+    text = wall(0, x0, 0.0, x0 + 4, 0.0) + (
+        f"\nmake_door, id=1000, wall0_id=0, wall1_id=-1, position_x={x0 + 1.75 - gap / 2!r}, position_y=0.0, "
+        f"position_z=1.25, width={4.5 - gap!r}, height=2.5"
+    )
+    model = compiled(text, door_leaves=False)
+    assert model.nodes == {}
+    (warning,) = model.warnings
+    assert warning.message == "wall_0: what its openings leave of it is thinner than 0.1 mm; skipped"

@@ -60,7 +60,7 @@ def test_folders_pair_by_scene_and_bad_predictions_count_as_empty(tmp_path):
     assert data["layout"]["mean"]["avg_f1"] == pytest.approx(0.25)
     text = " ".join(data["warnings"])
     assert "1: " in text and "prediction empty" in text
-    assert "2: prediction unreadable, scored as empty" in text and ":1:1:" in text  # located
+    assert "2: prediction: " in text and ":1:1:" in text and "2: " in text  # located, the line skipped
     assert "3: prediction missing" in text and "have no ground truth" in text
     assert "warning:" in r.stderr
 
@@ -92,10 +92,8 @@ def test_missing_ground_truth_exits_1(tmp_path):
 def test_lenient_keeps_the_good_lines_of_a_prediction(tmp_path):
     (tmp_path / "gt.txt").write_text(GT)
     (tmp_path / "pred.txt").write_text(GT + "make_wal, id=5\n")
-    strict = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json").stdout)
-    lenient = json.loads(
-        run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json", "--lenient").stdout
-    )
+    strict = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json", "--strict").stdout)
+    lenient = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json").stdout)
     assert strict["layout"]["mean"]["avg_f1"] == 0.0
     assert lenient["layout"]["mean"]["avg_f1"] == 1.0
 
@@ -133,3 +131,85 @@ def test_confidences_give_ap_in_the_table(tmp_path):
     assert r.exit_code == 0 and "AP@.25" in r.output
     data = json.loads(run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json").stdout)
     assert data["objects"]["ap"]["map"] == [1.0, 1.0]
+
+
+# -- issue 10 / 14: every class shown, empty ground truth, lenient predictions --------------------
+
+
+def test_an_empty_ground_truth_folder_is_an_error(tmp_path):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "pred").mkdir()
+    r = run("eval", str(tmp_path / "pred"), str(tmp_path / "gt"))
+    assert r.exit_code == 1
+    assert "no ground-truth scene files" in r.stderr
+    (tmp_path / "gt" / "notes.md").write_text("not a scene")
+    assert run("eval", str(tmp_path / "pred"), str(tmp_path / "gt")).exit_code == 1
+
+
+def test_long_class_names_never_run_together(tmp_path):
+    exts = ["prim", "curved_wall", "wall_prim", "door_state", "pillar"]
+    scene = Path(__file__).resolve().parents[1] / "examples" / "extensions.ssl"
+    args = [a for e in exts for a in ("--ext", e)]
+    r = run("eval", *args, str(scene), str(scene))
+    assert r.exit_code == 0, r.output
+    header = r.stdout.splitlines()[0].split()
+    for cls in ("wall", "door", "window", "curved_wall", "wall_prim", "pillar", "mean"):
+        assert cls in header, header
+
+
+def test_predictions_are_read_leniently_by_default_ground_truth_strictly(tmp_path):
+    (tmp_path / "gt.txt").write_text(GT)
+    (tmp_path / "pred.txt").write_text(GT.replace("height=2.0", "height=2.0, hieght=1") + "make_wal, id=9\n")
+    r = run("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json")
+    assert r.exit_code == 0, r.output
+    lay = json.loads(r.stdout)["layout"]["classes"]
+    assert lay["wall"]["avg_f1"] == 1.0  # the good lines count
+    assert "warning" in r.stderr and "make_wal" in r.stderr
+    strict = run("eval", "--strict", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"), "--json")
+    assert json.loads(strict.stdout)["layout"]["classes"]["wall"]["avg_f1"] == 0.0
+    r = run("eval", str(tmp_path / "gt.txt"), str(tmp_path / "pred.txt"))
+    assert r.exit_code == 1 and "make_wal" in r.stderr  # bad ground truth is an error
+
+
+def test_plots_say_the_colours_they_draw_mark_missing_predictions_and_show_every_class(tmp_path, monkeypatch):
+    import matplotlib.colors
+
+    from sslang import load_language
+    from sslang.mesh.render import COMPARE
+    from sslang.metrics import plots
+
+    r, g, b = matplotlib.colors.to_rgb(COMPARE[0])
+    assert b > r and b > g and "ground truth (blue)" in plots.OVERLAY_TITLE  # the title names the colour drawn
+    calls = []
+    monkeypatch.setattr(plots, "render_plan", lambda gt, out, compare=None, title="": calls.append((compare, title)))
+    gt = load_language().read(GT)
+    plots.plot_overlay(None, gt, tmp_path / "o.png", title="s1")
+    assert calls[0][0] is not None and len(calls[0][0]) == 0  # drawn as a comparison with nothing
+    assert "no prediction" in calls[0][1]
+    # Every object class is in the object figure; one scene is "1 scene".
+    classes = ["chair", "table", "sofa", "bed", "lamp", "cabinet", "shelf", "mirror", "vase", "clock", "jar", "fan"]
+    boxes = "\n".join(
+        f"make_bbox, id={3001 + k}, class={c}, position_x={k}.0, position_y=1.0, position_z=0.5, angle_z=0.0, "
+        "scale_x=0.5, scale_y=0.5, scale_z=1.0"
+        for k, c in enumerate(classes)
+    )
+    (tmp_path / "gt.txt").write_text(GT + boxes + "\n")
+    ev = evaluate_paths(tmp_path / "gt.txt", tmp_path / "gt.txt")
+    figures = []
+    real = plots._pyplot()
+
+    class Keep:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def close(self, fig):
+            figures.append(fig)
+
+    monkeypatch.setattr(plots, "_pyplot", lambda: Keep())
+    plots.plot_f1_curves(ev, tmp_path / "figs")
+    layout_fig, object_fig = figures
+    assert layout_fig.axes[0].get_title() == "Layout F1, 1 scene"
+    labels = {t.get_text() for t in object_fig.axes[0].get_legend().get_texts()}
+    assert labels == set(classes)
+    for fig in figures:
+        real.close(fig)

@@ -153,7 +153,7 @@ def test_unknown_class_label_is_a_warning_not_an_error(base):
 def test_non_utf8_file_is_a_located_error(tmp_path, base):
     p = tmp_path / "latin1.ssl"
     p.write_bytes(b"make_wall, id=0\n# caf\xe9\n")
-    with pytest.raises(SceneError, match=r"latin1.ssl:2:6: error: the file is not UTF-8"):
+    with pytest.raises(SceneError, match=r"latin1.ssl:2:6: error: the line is not UTF-8 text \(byte 0xe9\)"):
         base.read_file(p)
 
 
@@ -180,3 +180,62 @@ def test_optional_parameters_are_written_only_when_given_or_not_default():
     assert lang.read(explicit).write() == explicit
     opened = scene[1].replace(open_degree=1.5)
     assert opened.decl.name == "make_door" and "open_degree=1.5" in scene.replace([scene[0], opened]).write()
+
+
+# -- issue 14 ------------------------------------------------------------------------------------
+
+_W = "make_wall, id={}, a_x=0.0, a_y=0.0, a_z=0.0, b_x=1.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0"
+
+
+def test_a_lone_cr_ends_a_line(base):
+    for sep in ("\r", "\r\n", "\n"):
+        scene = base.read(sep.join(_W.format(i) for i in range(7)) + sep, "mac.ssl")
+        assert [e.line for e in scene] == list(range(1, 8)) and scene.final_newline
+
+
+def test_errors_of_one_line_are_capped_and_counted(base):
+    from sslang.reader import MAX_ERRORS_PER_LINE
+
+    line = "make_wall, id=0, " + ", ".join(f"q{i}=1" for i in range(500))
+    with pytest.raises(SceneError) as e:
+        base.read(line, "x.ssl")
+    diags = e.value.diagnostics
+    assert len(diags) == MAX_ERRORS_PER_LINE + 1
+    assert diags[-1].message == f"{500 + 1 - MAX_ERRORS_PER_LINE} more error(s) on this line not shown"
+
+
+def test_a_long_source_line_is_shown_around_the_caret():
+    from sslang.errors import Diagnostic
+
+    text = "a" * 5000 + "XYZ" + "b" * 5000
+    shown = str(Diagnostic("f.ssl", 1, 5001, "here", text)).splitlines()
+    assert shown[1].startswith("    ...") and shown[1].endswith("...") and len(shown[1]) < 140
+    assert shown[1][shown[2].index("^") : shown[2].index("^") + 3] == "XYZ"
+
+
+def test_undecodable_lines_are_errors_at_their_byte_or_skipped(base):
+    data = (_W.format(0) + "\n" + _W.format(1) + "\xff\n# \xe9\n").encode("latin-1")
+    with pytest.raises(SceneError) as e:
+        base.reader.read_bytes(data, "l.ssl")
+    assert [(d.line, d.column) for d in e.value.diagnostics] == [(2, len(_W.format(1)) + 1), (3, 3)]
+    scene = base.reader.read_bytes(data, "l.ssl", lenient=True)
+    assert len(scene) == 1 and all("\ufffd" in d.source_line for d in scene.warnings)
+    assert "\udcff" not in scene.write()
+
+
+def test_a_comment_after_a_skipped_line_never_becomes_the_pragma(base):
+    from sslang.catalog import pragma_extensions
+
+    text = "make_wal, id=0\n# ext: pillar\n" + _W.format(0) + "\n"
+    assert pragma_extensions(text) == ()
+    out = base.read(text, "p.ssl", lenient=True).write()
+    assert pragma_extensions(out) == () and out.startswith("## ext: pillar\n")
+    leading = "# ext: pillar\n" + _W.format(0) + "\n"
+    assert base.read(leading, lenient=True).write() == leading
+
+
+def test_duplicate_ids_name_the_first_line_in_file_order(base):
+    text = "make_wall,  id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=1.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    text += _W.format(0) + "\n"  # the first takes the general path (two spaces), the second the fast one
+    with pytest.raises(SceneError, match=r"<string>:2:15: error: duplicate id 0: .* already defined on line 1"):
+        base.read(text)

@@ -71,3 +71,50 @@ def test_cli_render_plan_points_and_3d(tmp_path):
     )
     assert res.exit_code == 0, res.output
     assert _pixels(tmp_path / "v.png")[..., :3].std() > 0.05  # not a blank picture
+
+
+EXT = ROOT / "tests" / "extensions"
+
+
+def test_extension_commands_are_drawn_in_their_colour_with_a_legend_and_a_label(tmp_path):
+    from matplotlib.figure import Figure
+
+    from sslang.mesh.render import plot_plan
+
+    lang = sslang.load_language([str(EXT / "radiator.lark")])
+    scene = lang.read_file(EXT / "room.ssl")
+    fig = Figure()
+    ax = fig.add_subplot()
+    own = plot_plan(ax, scene)
+    assert set(own) == {"make_radiator", "make_desk"}
+    assert np.allclose(own["make_radiator"], np.array([200, 40, 40]) / 255)  # its COLOR
+    assert {t.get_text() for t in ax.texts} >= {"radiator", "desk", "chair"}
+    red = [p for p in ax.patches if np.allclose(p.get_edgecolor()[:3], own["make_radiator"])]
+    assert len(red) >= 10  # the column radiator's fins and the panel radiator
+    png = render_plan(scene, tmp_path / "plan.png")
+    px = _pixels(png)[..., :3]
+    assert (np.abs(px - np.array([200, 40, 40]) / 255).max(axis=-1) < 0.03).sum() > 50
+
+
+def test_3d_view_shows_what_hangs_on_a_wall(tmp_path):
+    from sslang.mesh.compiler import compile_scene
+    from sslang.mesh.render import render_3d, view_triangles
+
+    lang = sslang.load_language([str(EXT / "radiator.lark")])
+    scene = lang.read_file(EXT / "room.ssl")
+    # Without wall 3 (x = 0), a camera on the -x side looks into the room at wall 1 (x = 5) and the
+    # panel radiator hanging on it (the column radiator, seen edge on, is left out).
+    scene = scene.replace([e for e in scene if (e.command, e.id) not in (("make_wall", 3), ("make_radiator", 7000))])
+    model = compile_scene(scene)
+    eye = np.array([-1.0, 0.0, 0.3])
+    eye /= np.linalg.norm(eye)
+    tris, _colors, names = view_triangles(model, eye)
+    edges = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=-1).max(axis=1)
+    assert edges.max() <= 0.2 + 1e-9  # long wall triangles were split (1/25 of the 5 m scene)
+    assert "radiator_7001" in names and "wall_1" in names
+    # A wall painted after everything in front of it would hide the radiator (one collection per
+    # node, each sorted as a whole, did: 0 red pixels): its red must show.
+    png = render_3d(model, tmp_path / "v.png", elev=float(np.degrees(np.arcsin(eye[2]))), azim=180.0)
+    px = _pixels(png)[..., :3]
+    red = (px[..., 0] > 0.4) & (px[..., 1] < 0.25) & (px[..., 2] < 0.25)
+    assert red.sum() > 3000

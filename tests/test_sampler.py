@@ -13,21 +13,25 @@ from shapely.geometry import Point, Polygon
 
 from sslang import SslangError, load_language
 from sslang.mesh.compiler import CompileOptions, compile_scene
-from sslang.synth.sampler import sample_scene, sampler_table
+from sslang.synth.plan import APARTMENT_PLAN
+from sslang.synth.sampler import SampleOptions, sample_scene, sampler_table
 from sslang.synth.walk import rooms_of
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 24  # scenes per statistical check
+# The statistical checks here encode the apartment style's layouts (grids of small rooms, some
+# diagonal walls, 0.15 m partitions); the ase style's are in tests/test_synth_ase.py.
+APARTMENT = SampleOptions(plan=APARTMENT_PLAN)
 
 
 @pytest.fixture(scope="module")
 def base_scenes(base):
-    return [sample_scene(base, 11, k) for k in range(N)]
+    return [sample_scene(base, 11, k, APARTMENT) for k in range(N)]
 
 
 @pytest.fixture(scope="module")
 def full_scenes(full):
-    return [sample_scene(full, 12, k) for k in range(12)]
+    return [sample_scene(full, 12, k, APARTMENT) for k in range(12)]
 
 
 def test_every_command_has_a_sampler(full):

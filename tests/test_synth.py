@@ -1,4 +1,8 @@
-"""sslang synth: reproducible ASE folders, and point clouds that look like Aria's semi-dense points."""
+"""sslang synth: reproducible ASE folders, and point clouds that look like Aria's semi-dense points.
+
+These tests encode the ``apartment`` style (the generator before the ``ase`` style): its
+datasets are made with ``style="apartment"``. The ``ase`` style's own figures are in
+tests/test_synth_ase.py."""
 
 from __future__ import annotations
 
@@ -13,15 +17,17 @@ from sslang import SslangError, load_language
 from sslang.ase import load_scene_folder
 from sslang.cli import main
 from sslang.synth.dataset import MARKER, scene_dir, synthesize
+from sslang.synth.plan import APARTMENT_PLAN
 from sslang.synth.raycast import embree_available
-from sslang.synth.sampler import sample_scene, scene_rng
-from sslang.synth.simulate import simulate_points
-from sslang.synth.walk import rooms_of, walkthrough
+from sslang.synth.sampler import SampleOptions, sample_scene, scene_rng
+from sslang.synth.simulate import APARTMENT_SIM, simulate_points
+from sslang.synth.walk import APARTMENT_WALK, rooms_of, walkthrough
 
 SEED, SCENES = 1, 3
 # Without embreex the numpy ray caster is minutes per apartment: point clouds need Embree here.
 needs_embree = pytest.mark.skipif(not embree_available(), reason="embreex is not installed (pip install embreex)")
 POINTS = embree_available()
+APARTMENT = SampleOptions(plan=APARTMENT_PLAN)
 
 
 def _files(root):
@@ -31,16 +37,16 @@ def _files(root):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth") / "one"
-    synthesize(root, SCENES, SEED, points=POINTS, progress=False)
+    synthesize(root, SCENES, SEED, points=POINTS, progress=False, style="apartment")
     return root
 
 
 def test_same_seed_is_byte_identical_across_workers_and_shards(dataset, tmp_path):
     two = tmp_path / "two"
-    synthesize(two, SCENES, SEED, workers=2, points=POINTS, progress=False)
+    synthesize(two, SCENES, SEED, workers=2, points=POINTS, progress=False, style="apartment")
     sharded = tmp_path / "sharded"
     for k in (1, 0):
-        synthesize(sharded, SCENES, SEED, shard=(k, 2), points=POINTS, progress=False)
+        synthesize(sharded, SCENES, SEED, shard=(k, 2), points=POINTS, progress=False, style="apartment")
     want = _files(dataset)
     assert set(want) >= {"manifest.json", "scene_000000/ase_scene_language.txt", "scene_000002/trajectory.csv"}
     assert ("scene_000001/semidense_points.csv.gz" in want) == POINTS
@@ -87,7 +93,7 @@ def test_folders_read_back_with_the_ase_readers(dataset):
     for k in range(SCENES):
         f = load_scene_folder(scene_dir(dataset, k))
         info = json.loads((scene_dir(dataset, k) / MARKER).read_text())
-        assert f.scene == sample_scene(lang, SEED, k)
+        assert f.scene == sample_scene(lang, SEED, k, APARTMENT)
         assert len(f.points) == info["points_confident"]
         assert len(load_scene_folder(scene_dir(dataset, k), confidence=None).points) == info["points"]
         assert np.all(np.diff(f.trajectory.timestamps_us) == 100_000)
@@ -130,8 +136,8 @@ def test_unfiltered_clouds_carry_outliers(dataset):
 def test_the_walk_visits_every_room_through_doors():
     lang = load_language()
     for k in range(4):
-        s = sample_scene(lang, 5, k)
-        t = walkthrough(s, scene_rng(5, k, 2))
+        s = sample_scene(lang, 5, k, APARTMENT)
+        t = walkthrough(s, scene_rng(5, k, 2), APARTMENT_WALK)
         from shapely import contains_xy
 
         visited = [bool(contains_xy(poly, t.positions[:, 0], t.positions[:, 1]).any()) for poly, _ in rooms_of(s)]
@@ -144,8 +150,8 @@ def test_the_walk_visits_every_room_through_doors():
 @needs_embree
 def test_extension_scenes_simulate(tmp_path):
     lang = load_language(["prim", "door_state", "pillar", "curved_wall", "wall_prim"])
-    s = sample_scene(lang, 2, 1)
-    cloud = simulate_points(s, walkthrough(s, scene_rng(2, 1, 2)), scene_rng(2, 1, 3))
+    s = sample_scene(lang, 2, 1, APARTMENT)
+    cloud = simulate_points(s, walkthrough(s, scene_rng(2, 1, 2), APARTMENT_WALK), scene_rng(2, 1, 3), APARTMENT_SIM)
     assert len(cloud.filtered()) > 20_000
 
 

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from ..errors import SceneError
-from .inputs import ext_option, fail, language_of
+from ..errors import SslangError
+from ..output import OutputError, check_folder
+from .inputs import ext_option, fail, language_of, trust_pragmas
 
 __all__ = ["eval_command"]
 
@@ -20,7 +21,13 @@ _MAX_WARNINGS = 20
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout (tables otherwise).")
 @click.option("--plots", "plots_dir", type=click.Path(file_okay=False), help="Write PNG figures into this folder.")
 @click.option("--max-overlays", type=int, default=50, show_default=True, help="Floor-plan overlays drawn with --plots.")
-@click.option("--lenient", is_flag=True, help="Keep the valid lines of partly bad predictions (else scored as empty).")
+@click.option(
+    "--lenient/--strict",
+    default=True,
+    show_default=True,
+    help="Predictions: skip a bad line with a warning (lenient), or score a partly bad prediction as empty "
+    "(strict). Ground truth is always read strictly.",
+)
 @click.option(
     "--objects",
     "unannotated",
@@ -53,10 +60,18 @@ def eval_command(
     or a PRED.conf.json sidecar).
 
     \b
+    Every command of the language is scored, or said not to be: extension
+    commands by their geometry's oriented box (layout-like ones, on or of walls,
+    by entity distance over its corners; the others by 3D IoU), unless their
+    module's METRIC says otherwise. Files are read with the extensions their
+    "# ext:" comments name; the Python of a path-named extension runs only
+    after --ext PATH.
+
+    \b
     Folders: GT/<scene>/ase_scene_language.txt (ASE) or GT/<scene>.txt; the
     prediction of <scene> is PRED/<scene>/ase_scene_language.txt, PRED/<scene>.txt
-    or PRED/<scene>.ssl. Missing, empty or invalid predictions count as empty
-    (with a warning); invalid ground truth is an error (exit 1).
+    or PRED/<scene>.ssl. Missing, empty or unreadable predictions count as empty
+    (with a warning); invalid or missing ground truth is an error (exit 1).
 
     \b
     Examples:
@@ -69,6 +84,11 @@ def eval_command(
 
     if plots_dir is not None and not force and Path(plots_dir).is_dir() and any(Path(plots_dir).iterdir()):
         fail(f"{plots_dir} is not empty; figures there would be overwritten (use --force)")
+    if plots_dir is not None:
+        try:
+            check_folder(plots_dir)  # made (with parents) and writable, before the evaluation runs
+        except OutputError as e:
+            fail(str(e))
     lang = language_of(exts)
     overlays: list[tuple[str, object, object]] = []
 
@@ -77,21 +97,31 @@ def eval_command(
             overlays.append((pair.name, pred_scene, gt_scene))
 
     try:
-        ev = evaluate_paths(pred, gt, lang, lenient=lenient, unannotated=unannotated, on_scene=keep)  # type: ignore[arg-type]
-    except (SceneError, FileNotFoundError) as e:
+        ev = evaluate_paths(
+            pred,
+            gt,
+            lang,
+            lenient=lenient,
+            unannotated=unannotated,  # type: ignore[arg-type]
+            on_scene=keep,
+            trust_pragma=trust_pragmas(),
+        )
+    except (SslangError, FileNotFoundError) as e:
         fail(str(e))
     for w in ev.warnings[:_MAX_WARNINGS]:
         click.echo(f"warning: {w}", err=True)
     if len(ev.warnings) > _MAX_WARNINGS:
         click.echo(f"warning: … and {len(ev.warnings) - _MAX_WARNINGS} more (all of them are in --json)", err=True)
     if plots_dir is not None:
-        from ..metrics.plots import overlay_name, plot_f1_curves, plot_overlay
+        from ..metrics.plots import OVERLAY_TITLE, overlay_name, plot_f1_curves, plot_overlay
 
         out = Path(plots_dir)
-        written = plot_f1_curves(ev, out)
-        for name, p, g in overlays:
-            written.append(
-                plot_overlay(p, g, out / overlay_name(name), title=f"{name}: ground truth (black), prediction (red)")
-            )  # type: ignore[arg-type]
+        try:
+            written = plot_f1_curves(ev, out)
+            for name, p, g in overlays:
+                title = OVERLAY_TITLE.format(name=name)
+                written.append(plot_overlay(p, g, out / overlay_name(name), title=title))  # type: ignore[arg-type]
+        except OSError as e:
+            fail(f"{out}: cannot write the figures: {e.strerror or e}")
         click.echo(f"{len(written)} figure(s) in {out}", err=True)
     click.echo(to_json(ev, per_scene=not no_per_scene) if as_json else format_report(ev), nl=not as_json)

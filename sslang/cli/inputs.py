@@ -3,15 +3,27 @@ files with their ``# ext:`` pragmas, and failing with a message instead of a tra
 
 from __future__ import annotations
 
+import itertools
+import os
 import sys
+import traceback
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
 import click
 
-from ..errors import SceneError, SslangError
-from ..language import Language, available_extensions, load_language, pragma_extensions
+from ..errors import Diagnostic, SceneError, SslangError
+from ..language import (
+    Language,
+    available_extensions,
+    load_language,
+    neighbour_hints,
+    pragmas_trusted,
+    read_scene_file,
+    scene_language,
+)
+from ..reader import MAX_FILE_BYTES, line_chunks
 from ..scene import SCENE_SUFFIXES as SCENE_SUFFIXES  # re-exported for the subcommand modules
 from ..scene import Scene, scene_paths
 
@@ -24,7 +36,18 @@ __all__ = [
     "read_or_exit",
     "read_path",
     "scene_files",
+    "set_debug",
+    "trust_pragmas",
 ]
+
+_DEBUG = False
+
+
+def set_debug(on: bool) -> None:
+    """``sslang --debug``: :func:`fail` also prints the traceback of the error being handled
+    (for extension authors: where in their GEOMETRY or SAMPLER it went wrong)."""
+    global _DEBUG
+    _DEBUG = on
 
 
 def ext_option(f):
@@ -34,7 +57,8 @@ def ext_option(f):
         "exts",
         multiple=True,
         metavar="NAME",
-        help="Select an extension (repeatable): " + ", ".join(available_extensions()) + ", or a .lark path.",
+        help="Select an extension (repeatable): " + ", ".join(available_extensions()) + ", or a .lark path "
+        "(whose .py beside it may then run).",
     )(f)
 
 
@@ -47,7 +71,9 @@ def language_of(exts: Sequence[str]) -> Language:
 
 
 def fail(message: str, code: int = 1) -> NoReturn:
-    """Print ``message`` on stderr and exit with ``code``."""
+    """Print ``message`` on stderr and exit with ``code`` (with ``--debug``, the traceback first)."""
+    if _DEBUG and sys.exc_info()[1] is not None:
+        click.echo("".join(traceback.format_exception(sys.exc_info()[1])).rstrip(), err=True)
     click.echo(message, err=True)
     sys.exit(code)
 
@@ -59,6 +85,12 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
         if str(p) == "-":
             out.append(p)
         elif p.is_dir():
+            unreadable: list[OSError] = []
+            for _ in os.walk(p, onerror=unreadable.append):  # rglob skips what it cannot read, silently
+                pass
+            if unreadable:
+                e = unreadable[0]
+                raise click.BadParameter(f"{e.filename}: cannot read the folder: {e.strerror or e}", param_hint="FILE")
             out.extend(scene_paths(p))
         elif p.exists():
             out.append(p)
@@ -67,40 +99,52 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
     return out
 
 
+def trust_pragmas() -> bool:
+    """Whether ``# ext:`` comments may run the Python beside the ``.lark`` files they name: only
+    when the user says so, with the environment variable ``SSLANG_TRUST_PRAGMAS=1`` (``--ext PATH``
+    trusts one extension)."""
+    return pragmas_trusted()
+
+
 def file_language(lang: Language, text: str, path: Path | None = None) -> Language:
     """``lang`` plus the extensions the file names in a ``# ext: ...`` comment
-    (``.lark`` paths there are relative to the file)."""
-    extra = []
-    for e in pragma_extensions(text):
-        if e.endswith(".lark") and path is not None and not Path(e).is_absolute():
-            e = str(path.parent / e)
-        if e not in lang.extensions and Path(e).stem not in lang.extensions:
-            extra.append(e)
-    return language_of((*_selection(lang), *extra)) if extra else lang
-
-
-def _selection(lang: Language) -> tuple[str, ...]:
-    # Extensions loaded by path are named by their stem; reload them by their file.
-    files = {
-        f.extension: f.name
-        for f in lang.fragments
-        if f.extension and f.name.endswith(".lark") and not f.name.startswith("extensions/")
-    }
-    return tuple(files.get(e, e) for e in lang.extensions)
+    (``.lark`` paths there are relative to the file); SceneError located at the comment."""
+    return scene_language(lang, text, path, trust_pragma=trust_pragmas())
 
 
 def read_path(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
     """Read a scene file (``-`` for stdin) with ``lang`` and the extensions the file names
     in a ``# ext: ...`` comment; SceneError (bytes that are not UTF-8 included) or OSError."""
     if str(path) == "-":
-        text = sys.stdin.read()
-        return file_language(lang, text).read(text, "<stdin>", lenient=lenient)
-    data = Path(path).read_bytes()
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        return lang.read_file(path, lenient=lenient)  # raises the located decoding error
-    return file_language(lang, text, Path(path)).read(text, str(path), lenient=lenient)
+        # bytes, as files are read: lines that are not UTF-8 are located errors (skipped with lenient)
+        data = sys.stdin.buffer.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            too_big = "the input is larger than the most sslang reads as one scene"
+            raise SceneError([Diagnostic("<stdin>", 1, 1, too_big)])
+        text = data.decode("utf-8", "surrogateescape")
+        return file_language(lang, text).reader.read_bytes(data, "<stdin>", lenient=lenient)
+    return read_scene_file(path, lang, lenient=lenient, trust_pragma=trust_pragmas())
+
+
+def check_path(lang: Language, path: str | Path, *, lenient: bool = False) -> tuple[int, list[Diagnostic]]:
+    """Check a scene file (``-`` for stdin) as :func:`read_path` reads it, streaming a file chunk by
+    chunk (memory is not a multiple of the file): (entities kept, diagnostics, errors included).
+    SceneError for what stops the reading (a bad ``# ext:`` comment, a NUL byte), or OSError."""
+    if str(path) == "-":
+        scene = read_path(lang, path, lenient=lenient)
+        return len(scene), list(scene.warnings)
+    chunks = line_chunks(path)
+    # The '# ext:' comment leads the file: the chunks up to its first line that is not a comment
+    # name the language (a chunk can hold a single line).
+    head: list[bytes] = []
+    for chunk in chunks:
+        head.append(chunk)
+        if any(ln.strip() and not ln.lstrip().startswith(b"#") for ln in chunk.splitlines()):
+            break
+    text = b"".join(head).decode("utf-8", "surrogateescape")
+    language = file_language(lang, text, Path(path))
+    count, diags = language.reader.check_chunks(itertools.chain(head, chunks), str(path), lenient=lenient)
+    return count, neighbour_hints(diags, path)
 
 
 def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:

@@ -10,7 +10,7 @@ import click
 
 from ..errors import SceneError
 from ..language import available_extensions
-from .inputs import ext_option, language_of, read_or_exit, read_path, scene_files
+from .inputs import check_path, ext_option, language_of, read_or_exit, scene_files
 
 
 @click.command()
@@ -32,7 +32,7 @@ def check(paths: tuple[str, ...], lenient: bool, quiet: bool, as_json: bool, ext
     n_entities = 0
     for f in files:
         try:
-            scene = read_path(lang, f, lenient=lenient)
+            count, diags = check_path(lang, f, lenient=lenient)  # streamed: memory is not a multiple of the file
         except SceneError as e:
             bad += 1
             _report(e.diagnostics, as_json)
@@ -41,8 +41,11 @@ def check(paths: tuple[str, ...], lenient: bool, quiet: bool, as_json: bool, ext
             bad += 1
             click.echo(f"{f}: {e.strerror or e}", err=True)
             continue
-        n_entities += len(scene)
-        _report(scene.warnings, as_json)
+        _report(diags, as_json)
+        if any(d.severity == "error" for d in diags):
+            bad += 1
+        else:
+            n_entities += count
     if not quiet and not as_json:
         status = "ok" if not bad else f"{bad} invalid"
         click.echo(f"{len(files)} file(s), {n_entities} entities: {status}", err=True)

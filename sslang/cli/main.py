@@ -31,7 +31,38 @@ LAZY_COMMANDS = {
     "render": "sslang.cli.mesh:render_command",
     "eval": "sslang.cli.eval:eval_command",
     "synth": "sslang.cli.synth:synth_command",
+    "stats": "sslang.cli.stats:stats_command",
+    "scan": "sslang.cli.stats:scan_command",
+    "predict": "sslang.cli.predict:predict_command",
+    "train": "sslang.cli.neural:train_command",
+    "model": "sslang.cli.neural:model_group",
 }
+
+
+#: The optional extra (``pip install 'sslang[EXTRA]'``) that brings a lazily loaded command's dependencies,
+#: by command, then by the missing module for the others.
+COMMAND_EXTRAS = {"train": "neural", "model": "neural", "predict": "neural"}
+MODULE_EXTRAS = {
+    "torch": "neural",
+    "safetensors": "neural",
+    "build123d": "cad",
+    "ifcopenshell": "bim",
+    "embreex": "synth",
+}
+
+
+def missing_dependency(command: str, module: str) -> str:
+    """What to tell a user whose ``sslang COMMAND`` cannot import ``module``.
+
+    >>> missing_dependency("train", "torch")
+    "'sslang train' needs torch: pip install 'sslang[neural]'"
+    >>> missing_dependency("compile", "build123d.topology")
+    "'sslang compile' needs build123d: pip install 'sslang[cad]'"
+    """
+    top = module.split(".")[0]
+    extra = COMMAND_EXTRAS.get(command) or MODULE_EXTRAS.get(top)
+    how = f"pip install 'sslang[{extra}]'" if extra else f"pip install {top}"
+    return f"'sslang {command}' needs {top}: {how}"
 
 
 class _Group(click.Group):
@@ -51,19 +82,22 @@ class _Group(click.Group):
             return getattr(importlib.import_module(module), attr)
         except ModuleNotFoundError as e:
             # A missing optional dependency is a clear message, not a traceback.
-            raise click.UsageError(f"'sslang {name}' needs {e.name}: pip install 'sslang[{name}]'") from None
+            raise click.UsageError(missing_dependency(name, e.name or "")) from None
 
     def resolve_command(self, ctx: click.Context, args: list[str]):
         try:
             return super().resolve_command(ctx, args)
         except click.UsageError:
+            if args and args[0] in LAZY_COMMANDS:
+                raise  # a known command that cannot load (a missing dependency): get_command's message
             hint = suggest(args[0], self.list_commands(ctx)) if args else ""
             raise click.UsageError(f"no such command '{args[0]}'" + (f"; {hint}" if hint else "")) from None
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="sslang")
-def main() -> None:
+@click.option("--debug", is_flag=True, help="Show the full traceback of an error (e.g. in an extension's code).")
+def main(debug: bool) -> None:
     """sslang: the SceneScript language toolchain.
 
     A scene is a short program, one command per line:
@@ -83,7 +117,13 @@ def main() -> None:
       sslang fmt scene.ssl              canonical text on stdout
       sslang tokenize scene.ssl --json  tokens and slots
       sslang commands --ext prim        the declared commands
+
+    A "# ext:" comment never runs code: the Python beside a .lark that only a
+    comment names is imported after --ext PATH (or SSLANG_TRUST_PRAGMAS=1).
     """
+    from .inputs import set_debug
+
+    set_debug(debug)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import click
 
 from ..errors import SceneError, SslangError
+from ..output import OutputError, atomic_path, check_output
 from .inputs import SCENE_SUFFIXES, ext_option, fail, language_of, read_or_exit
 
 if TYPE_CHECKING:
@@ -50,13 +51,15 @@ def _compile(scene, options):
     return model
 
 
-def _guard_output(src: str, out: Path, force: bool) -> None:
-    if src != "-" and out.resolve() == Path(src).resolve():
-        fail(f"{out}: refusing to overwrite the input scene")
+def _guard_output(out: Path, force: bool, *inputs: str | None) -> None:
+    """Refuse an output that is an input (a hard link or symlink to one included), an existing
+    file without --force, or a scene file name; create its missing folders."""
     if out.suffix.lower() in SCENE_SUFFIXES:
         fail(f"{out}: refusing to write a mesh over a scene file name (.ssl/.txt)")
-    if out.exists() and not force:
-        fail(f"{out} exists; use --force to overwrite it")
+    try:
+        check_output(out, force=force, inputs=[i for i in inputs if i is not None])
+    except OutputError as e:
+        fail(str(e))
 
 
 _compile_opts = [
@@ -136,7 +139,7 @@ def compile_command(
     from ..mesh.export import FORMATS, export, file_kind
 
     out = Path(output)
-    _guard_output(path, out, force)
+    _guard_output(out, force, path)
     kind = file_kind(out)
     if kind not in FORMATS:
         raise click.BadParameter(
@@ -148,7 +151,7 @@ def compile_command(
         click.echo(str(w), err=True)
     model = _compile(scene, options())
     try:
-        export(model, out, kind)
+        export(model, out, kind)  # atomic: a failure or a kill leaves no partial file
     except ModuleNotFoundError as e:
         extra = FORMATS[kind]
         fail(f"writing .{kind} needs {e.name}: pip install 'sslang[{extra}]'")
@@ -202,28 +205,30 @@ def render_command(
     from ..mesh import render
 
     out = Path(output)
-    _guard_output(path, out, force)
+    _guard_output(out, force, path, compare, cloud)
     lang = language_of(exts)
     if Path(path).is_dir():
         # an ASE scene folder (real or made by sslang synth): plan over its points and trajectory
         if view != "plan" or compare or cloud:
             raise click.UsageError("a scene folder draws as a floor plan (no --view 3d, --compare or --points)")
         try:
-            render.render_folder(path, out, lang if exts else None, title=title)
+            with atomic_path(out) as tmp:
+                render.render_folder(path, tmp, lang if exts else None, title=title)
         except SslangError as e:
             fail(str(e))
         click.echo(f"{out}: plan", err=True)
         return
     scene = read_or_exit(lang, path)
+    if view == "3d" and compare:
+        raise click.UsageError("--compare draws floor plans only (use --view plan)")
+    model = _compile(scene, options()) if view == "3d" else None
+    other = read_or_exit(lang, compare) if compare else None
     try:
-        if view == "3d":
-            if compare:
-                raise click.UsageError("--compare draws floor plans only (use --view plan)")
-            model = _compile(scene, options())
-            render.render_3d(model, out, title=title)
-        else:
-            other = read_or_exit(lang, compare) if compare else None
-            render.render_plan(scene, out, compare=other, points=cloud, title=title)
+        with atomic_path(out) as tmp:  # a failure or a kill leaves no partial picture
+            if model is not None:
+                render.render_3d(model, tmp, title=title or Path(scene.filename).name)
+            else:
+                render.render_plan(scene, tmp, compare=other, points=cloud, title=title or Path(scene.filename).name)
     except SslangError as e:
         fail(str(e))
     except ValueError as e:  # matplotlib: unknown picture format

@@ -30,6 +30,18 @@ def _shard(value: str | None) -> tuple[int, int]:
 @click.option("--shard", metavar="K/N", help="Make only scenes with index % N == K (split a run across machines).")
 @click.option("--no-points", is_flag=True, help="Scene programs and trajectories only, no point clouds.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@click.option(
+    "--style",
+    type=click.Choice(["ase", "apartment"]),
+    default="ase",
+    show_default=True,
+    help="ase: calibrated on real ASE scenes; apartment: grids of small rooms (README, Synthetic training data).",
+)
+@click.option(
+    "--objects",
+    type=click.Choice(["none", "boxes"]),
+    help="make_bbox lines in the target: none (as ASE layouts) or boxes. Default: the style's (ase none).",
+)
 @ext_option
 def synth_command(
     out: str,
@@ -39,13 +51,15 @@ def synth_command(
     shard: str | None,
     no_points: bool,
     quiet: bool,
+    style: str,
+    objects: str | None,
     exts: tuple[str, ...],
 ) -> None:
     """Generate random scenes with simulated semi-dense point clouds, as ASE scene folders.
 
     Each scene folder holds ase_scene_language.txt, semidense_points.csv.gz and
     trajectory.csv; manifest.json records the seed, the language and totals.
-    Scene K depends only on (seed, K, language): runs resume where they
+    Scene K depends only on (seed, K, language, style): runs resume where they
     stopped, and workers and shards never change a byte.
 
     \b
@@ -53,6 +67,11 @@ def synth_command(
       sslang synth --out data --scenes 1000 --seed 0 --workers 2
       sslang synth --out data --scenes 100000 --shard 3/16     # one of 16 array jobs
       sslang synth --out data-ext --scenes 100 --ext prim --ext door_state
+      sslang synth --out data-stairs --scenes 100 --ext examples/stairs/stairs.lark
+
+    Extensions named by path are recorded by their absolute path in manifest.json and in
+    each scene's "# ext:" comment; editing one (its .lark or the Python beside it) changes
+    the language hash, and a resume then refuses to mix old and new scenes.
     """
     from ..synth.dataset import synthesize
 
@@ -62,11 +81,13 @@ def synth_command(
             out,
             scenes,
             seed,
-            lang.extensions,
+            lang.selection,
             workers=workers,
             shard=_shard(shard),
             points=not no_points,
             progress=not quiet,
+            style=style,
+            objects=objects,
         )
     except SslangError as e:
         fail(str(e))

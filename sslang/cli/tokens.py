@@ -10,6 +10,9 @@ import click
 
 from ..corpus import build_corpus
 from ..errors import SslangError
+from ..output import OutputError, atomic_path, check_output
+from ..reader import read_scene_bytes
+from ..tokenizer import checked_origin
 from .inputs import ext_option, fail, language_of, read_or_exit
 
 
@@ -22,7 +25,10 @@ def _origin(value: str | None) -> tuple[float, float, float] | None:
         raise click.BadParameter("expected X,Y,Z numbers, e.g. --origin -2.6,-3.3,0") from None
     if len(xyz) != 3:
         raise click.BadParameter("expected three numbers X,Y,Z")
-    return xyz  # type: ignore[return-value]
+    try:
+        return checked_origin(xyz)  # finite, and small enough not to overflow a shifted value
+    except SslangError as e:
+        raise click.BadParameter(str(e)) from None
 
 
 @click.command()
@@ -64,21 +70,21 @@ def tokenize(
     sslang tokenize scenes/ -o corpus.npz --workers 2
     """
     lang = language_of(exts)
-    tok = lang.tokenizer(profile)
+    xyz = _origin(origin)
+    out = _npz_output(output, force, path) if output is not None else None
     if Path(path).is_dir():
-        if output is None:
+        if out is None:
             raise click.UsageError("a folder needs -o corpus.npz")
-        if Path(output).exists() and not force:
-            fail(f"{output} exists; use --force to overwrite it")
         try:
             summary = build_corpus(
                 lang,
                 profile,
                 Path(path),
-                Path(output),
+                out,
                 workers=workers,
-                origin=_origin(origin),
+                origin=xyz,
                 skip_invalid=skip_invalid,
+                overwrite=force,
             )
         except SslangError as e:
             fail(str(e))
@@ -87,10 +93,11 @@ def tokenize(
             click.echo(f"skipped: {name}", err=True)
         return
     scene = read_or_exit(lang, path)
+    lang = scene.language  # with the extensions its "# ext:" comment names
     try:
-        seq = tok.tokenize(scene, origin=_origin(origin))
-    except SslangError as e:
-        fail(f"{path}: {e}")
+        seq = lang.tokenizer(profile).tokenize(scene, origin=xyz)
+    except SslangError as e:  # located (FILE:LINE:COL) when it is about a value of the file
+        fail(str(e) if getattr(e, "diagnostics", ()) else f"{path}: {e}")
     if as_json or output is None:
         payload = {
             "profile": profile,
@@ -101,12 +108,27 @@ def tokenize(
         if seq.origin is not None:
             payload["origin"] = list(seq.origin)
         click.echo(json.dumps(payload) if as_json else " ".join(map(str, seq.tokens.tolist())))
-    if output is not None:
+    if out is not None:
         import numpy as np
 
-        if Path(output).exists() and not force:
-            fail(f"{output} exists; use --force to overwrite it")
-        np.savez(output, tokens=seq.tokens, slots=seq.slots)
+        try:
+            with atomic_path(out, overwrite=force) as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, tokens=seq.tokens, slots=seq.slots)  # a file object: numpy adds no suffix
+        except OutputError as e:
+            fail(str(e))
+        click.echo(f"{out}: {len(seq.tokens)} tokens", err=True)
+
+
+def _npz_output(output: str, force: bool, source: str) -> Path:
+    """The file ``-o`` names, with ``.npz`` added as numpy would (``-o tok`` writes ``tok.npz``), checked
+    before any work: not the input, not an existing file without --force; missing folders are made."""
+    out = Path(output)
+    if out.suffix.lower() != ".npz":
+        out = out.with_name(out.name + ".npz")
+    try:
+        return check_output(out, force=force, inputs=[source])
+    except OutputError as e:
+        fail(str(e))
 
 
 @click.command()
@@ -122,19 +144,32 @@ def tokenize(
 def detokenize(path: str, profile: str | None, origin: str | None, exts: tuple[str, ...]) -> None:
     """Turn tokenize's JSON ({"tokens": [...]}) back into scene text."""
     lang = language_of(exts)
-    raw = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     try:
-        payload = json.loads(raw)
-        tokens = payload["tokens"] if isinstance(payload, dict) else payload
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        data = sys.stdin.buffer.read() if path == "-" else read_scene_bytes(path)
+    except SslangError as e:  # too large, or not text
+        fail(str(e))
+    except OSError as e:  # missing, a folder, unreadable
+        fail(f"{path}: {e.strerror or e}")
+    try:
+        payload = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         fail(f'{path}: expected JSON with a "tokens" list ({e})')
-    prof = profile or (payload.get("profile") if isinstance(payload, dict) else None) or "native"
+    tokens = payload.get("tokens") if isinstance(payload, dict) else payload
+    if not isinstance(tokens, list) or not all(isinstance(t, int) and not isinstance(t, bool) for t in tokens):
+        fail(f'{path}: expected JSON with a "tokens" list of integers')
+    meta = payload if isinstance(payload, dict) else {}
+    prof = profile or meta.get("profile") or "native"
+    if prof not in ("native", "ase"):
+        fail(f"{path}: unknown profile {prof!r} (native or ase)")
     orig = _origin(origin)
-    if orig is None and isinstance(payload, dict) and payload.get("origin") is not None:
-        orig = tuple(payload["origin"])
-    if isinstance(payload, dict) and payload.get("language") not in (None, lang.hash):
+    if orig is None and meta.get("origin") is not None:
+        try:
+            orig = checked_origin(meta["origin"])
+        except SslangError as e:
+            fail(f"{path}: {e}")
+    if meta.get("language") not in (None, lang.hash):
         fail(
-            f"{path}: tokens were made with another language ({payload['language'][:12]}); "
+            f"{path}: tokens were made with another language ({str(meta['language'])[:12]}); "
             f"this one is {lang.hash[:12]} (check --ext)"
         )
     try:

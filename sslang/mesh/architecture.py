@@ -88,10 +88,14 @@ def opening(e: Entity, ctx: Context, kind: str) -> tuple[list[Part], dict | None
     frame = None
     for wid in ids:
         host = ctx.entity("make_wall", wid)
+        key = "wall0_id" if wid == int(e["wall0_id"]) else "wall1_id"
         if host is None:
+            ctx.warn(e, f"its host wall {wid} is not in the scene; not cut", key)
             continue
         f = ctx.wall_frame(host)
         if not f.length > MIN_WALL:
+            # The wall itself is skipped with its own warning; the opening must be named too.
+            ctx.warn(e, f"its host wall {wid} is zero-length ({f.length:.3g} m); nothing to cut", key)
             continue
         pa = p - f.a
         s = float(np.dot(pa, f.u))

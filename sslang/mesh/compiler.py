@@ -34,11 +34,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import Diagnostic, SceneError, SslangError
+from ..language import user_code_failure
 from ..values import Label
 from . import architecture
 from .context import CompileOptions, Context, loop_polygon, node_label, node_name, signed_area
 from .export import export, to_trimesh_scene, union_mesh
-from .geometry import GeometryFn, Part, as_parts
+from .geometry import SNAP, GeometryFn, Part, as_parts
 from .kernel import check_watertight, manifold, mesh_arrays, repair_slivers
 
 if TYPE_CHECKING:
@@ -53,7 +54,9 @@ __all__ = [
     "CompiledScene",
     "Node",
     "class_color",
+    "command_color",
     "compile_scene",
+    "geometry_parts",
     "geometry_table",
     "node_name",
 ]
@@ -91,6 +94,20 @@ def geometry_table(language: Language) -> dict[str, GeometryFn | None]:
     ['make_bbox', 'make_door', 'make_pillar', 'make_wall', 'make_window']
     """
     return _tables(language)[0]
+
+
+def command_color(language: Language, command: str) -> tuple[int, int, int, int]:
+    """The RGBA colour of a command's solids: its module's ``COLOR`` entry, else a stable
+    colour from the command's name (the same in meshes, plans and legends).
+
+    >>> from sslang import load_language
+    >>> command_color(load_language(["pillar"]), "make_pillar")
+    (180, 170, 160, 255)
+    """
+    c = _tables(language)[1].get(command)
+    if c is None:
+        return (*_PALETTE[zlib.crc32(command.encode()) % len(_PALETTE)], 255)
+    return tuple(int(x) for x in (*c, 255)[:4])  # type: ignore[return-value]
 
 
 # -- the result ------------------------------------------------------------------
@@ -189,7 +206,7 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         fn = table[e.command]
         if fn is None:
             continue
-        for p in as_parts(fn(e, ctx)):
+        for p in geometry_parts(fn, e, ctx):
             why = p.problem()
             if why:
                 what = {"cut": "opening", "into": "part"}.get(p.role, "solid")
@@ -274,9 +291,16 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         if cutters:
             solid = Manifold.batch_boolean([solid, *cutters], OpType.Subtract)
         if solid.status() != no_error:
-            raise SslangError(f"{labels[h]}: the CSG kernel failed ({solid.status()})")
+            raise SceneError(
+                [_located(scene.filename, entities[h], f"{labels[h]}: the CSG kernel failed ({solid.status()})")]
+            )
         if solid.is_empty():
             ctx.warn(entities[h], "its openings remove the whole solid; skipped")
+            continue
+        if cutters and _thinness(solid) < MIN_THICKNESS:
+            # A door as wide as its wall leaves a sliver that a float32 reader cannot resolve (or
+            # can at one place and not at another): that is no solid, wherever it lies.
+            ctx.warn(entities[h], f"what its openings leave of it is thinner than {MIN_THICKNESS * 1000:g} mm; skipped")
             continue
         verts, faces, face_entity = mesh_arrays(solid, origin_of, h)
         e = entities[h]
@@ -310,12 +334,84 @@ def compile_scene(scene: Scene, options: CompileOptions | None = None) -> Compil
         )
     # Only the flagged meshes changed (or may still be open): check them again.
     bad = check_watertight({n: (nodes[n].vertices, nodes[n].faces) for n in flagged})
+    for n in list(bad):
+        # What openings leave of a solid can be thinner than a float32 reader resolves (a wall cut
+        # all but a micrometre): that is no solid, and is skipped with a warning naming it.
+        if n in forced and _thinness(forced[n]) < MIN_THICKNESS:
+            ctx.warn(nodes[n].entity, f"it is thinner than {MIN_THICKNESS * 1000:g} mm; skipped")
+            del nodes[n], forced[n]
+            bad.remove(n)
     if bad:
-        raise SslangError("not watertight after compiling (a bug; please report the scene): " + ", ".join(bad))
+        raise SceneError(
+            [
+                _located(
+                    scene.filename,
+                    nodes[n].entity,
+                    f"{n}: not watertight after compiling (a bug; please report the scene)",
+                )
+                for n in bad
+            ]
+        )
     warnings = tuple(ctx.diagnostics)
     if opts.strict and warnings:
         raise SceneError([Diagnostic(d.file, d.line, d.column, d.message, d.source_line) for d in warnings])
     return CompiledScene(scene, opts, nodes, warnings, tuple(parts), labels, forced, origin_of)
+
+
+def geometry_parts(fn: GeometryFn, e: Entity, ctx: Context) -> list[Part]:
+    """The parts a command's GEOMETRY gives for ``e``; what goes wrong in that (user) code is a
+    SceneError located at the entity, naming the function's file and line (``--debug`` shows the
+    traceback, chained as the cause)."""
+    try:
+        got = as_parts(fn(e, ctx))
+    except Exception as exc:
+        raise SceneError([_user_code_error(e, ctx, f"GEOMETRY raised {user_code_failure(exc)}")]) from exc
+    bad = next((p for p in got if not isinstance(p, Part)), None)
+    if bad is not None:
+        where = _where_defined(fn)
+        raise SceneError(
+            [
+                _user_code_error(
+                    e,
+                    ctx,
+                    f"GEOMETRY{where} returned {type(bad).__name__} {_short(bad)}, not Parts "
+                    "(build them with box, cylinder or prism from sslang.mesh.geometry)",
+                )
+            ]
+        )
+    return got
+
+
+def _user_code_error(e: Entity, ctx: Context, message: str) -> Diagnostic:
+    line, col = e.position(None)
+    name = e.command if e.id is None else f"{e.command} {e.id}"
+    return Diagnostic(ctx.scene.filename, line, col, f"{name}: {message}", e.source)
+
+
+def _where_defined(fn: object) -> str:
+    code = getattr(fn, "__code__", None)
+    return f" ({Path(code.co_filename).name}:{code.co_firstlineno})" if code is not None else ""
+
+
+def _short(v: object) -> str:
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+#: Solids thinner than this (m) once openings are cut are skipped with a warning.
+MIN_THICKNESS = 100 * SNAP
+
+
+def _thinness(solid: Manifold) -> float:
+    """Twice the volume over the surface area: about the thickness of a slab-like solid (m)."""
+    area = solid.surface_area()
+    return 2 * solid.volume() / area if area > 0 else 0.0
+
+
+def _located(filename: str, e: Entity, message: str) -> Diagnostic:
+    """An error about entity ``e`` in the reader's form: FILE:LINE:COL, its line and a caret."""
+    line, col = e.position()
+    return Diagnostic(filename, line, col, message, e.source)
 
 
 def _slabs(ctx: Context, nodes: dict[str, Node], entities: Sequence[Entity]) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import SslangError
+from ..output import atomic_path, write_atomic
 from .bim import export_ifc
 from .cad import export_step
 from .kernel import check_watertight, mesh_arrays, repair_slivers
@@ -147,16 +148,21 @@ def union_mesh(model: CompiledScene) -> trimesh.Trimesh:
 def export(model: CompiledScene, path: str | Path, file_type: str | None = None) -> Path:
     """Write ``model`` to ``path``; the type comes from the suffix unless ``file_type`` is given.
 
-    Every mesh is checked watertight before it is written.
+    Every mesh is checked watertight before it is written; the file is written atomically
+    (:mod:`sslang.output`): a failure leaves no partial file. A scene with no solids is an error.
     """
     path = Path(path)
     kind = file_kind(path, file_type)
     if kind not in FORMATS:
         raise SslangError(f"{path}: unknown output type '{kind}' (use one of: {', '.join(FORMATS)})")
-    if kind == "step":
-        return export_step(model, path)
-    if kind == "ifc":
-        return export_ifc(model, path)
+    if not model.nodes:
+        n = len(model.source.entities)
+        what = f"none of its {n} entities compiled to a solid" if n else "it has no entities"
+        raise SslangError(f"{model.source.filename}: nothing to write to {path}: {what}")
+    if kind in ("step", "ifc"):
+        with atomic_path(path) as tmp:
+            (export_step if kind == "step" else export_ifc)(model, tmp)
+        return path
     if kind == "glb":
         data = to_trimesh_scene(model).export(file_type="glb")
     else:
@@ -165,5 +171,4 @@ def export(model: CompiledScene, path: str | Path, file_type: str | None = None)
         if bad:
             raise SslangError(f"{path}: the merged scene mesh is not watertight (a bug; please report the scene)")
         data = mesh.export(file_type=kind)
-    path.write_bytes(data if isinstance(data, bytes) else data.encode("utf-8"))
-    return path
+    return write_atomic(path, data if isinstance(data, bytes) else data.encode("utf-8"))

@@ -43,6 +43,7 @@ __all__ = [
     "Part",
     "as_parts",
     "box",
+    "box_faces",
     "cylinder",
     "euler_matrix",
     "frame_matrix",
@@ -240,10 +241,51 @@ def _clean_matrix(r: object) -> Matrix:
 def box(center: Sequence[float], size: Sequence[float], rotation: object = IDENTITY) -> Part:
     """A box of full side lengths ``size`` centred on ``center``, its axes the columns of ``rotation``.
 
+    Its *faces* are snapped to the SNAP grid of its own frame (not its centre and size apart), so
+    boxes that touch in one frame touch exactly, wherever they are (see :func:`box_faces`).
+
     >>> box((0, 0, 0.5), (1, 1, 1), yaw_matrix(math.pi / 2)).rotation[0]
     (0.0, -1.0, 0.0)
+    >>> a, b = box((-1.3666665, 0, 0), (0.2666667, 1, 1)), box((-1.1, 0, 0), (0.2666667, 1, 1))
+    >>> box_faces(a)[1][0] == box_faces(b)[0][0]   # steps of a flight share their face exactly
+    True
     """
-    return Part("box", _snap3(size), _snap3(center), _clean_matrix(rotation))
+    r = _clean_matrix(rotation)
+    sx, sy, sz = (float(s) for s in size)
+    cx, cy, cz = (float(c) for c in center)
+    if r is IDENTITY or r == IDENTITY:
+        q = (cx, cy, cz)
+    else:
+        (a, b, c), (d, e, f), (g, h, i) = r
+        q = (a * cx + d * cy + g * cz, b * cx + e * cy + h * cz, c * cx + f * cy + i * cz)  # Rᵀ c
+    lo = _snap3((q[0] - sx / 2, q[1] - sy / 2, q[2] - sz / 2))
+    hi = _snap3((q[0] + sx / 2, q[1] + sy / 2, q[2] + sz / 2))
+    snapped = _snap3((hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]))
+    mx, my, mz = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2)
+    if r is IDENTITY or r == IDENTITY:
+        mid = (mx, my, mz)
+    else:
+        (a, b, c), (d, e, f), (g, h, i) = r
+        mid = (a * mx + b * my + c * mz, d * mx + e * my + f * mz, g * mx + h * my + i * mz)
+    return Part("box", snapped, mid, r)
+
+
+def box_faces(part: Part) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The (low, high) corners of a box in its own frame, on the SNAP grid: what the kernel builds.
+
+    Both corners are recovered from the part's centre and size by snapping, so they are exact
+    grid values, and boxes of one frame that touch share them bit for bit.
+
+    >>> box_faces(box((1.0, 0.0, 0.5), (0.2, 1.0, 1.0)))
+    ((0.9, -0.5, 0.0), (1.1, 0.5, 1.0))
+    """
+    (a, b, c), (d, e, f), (g, h, i) = part.rotation
+    cx, cy, cz = part.center
+    sx, sy, sz = part.size
+    q = (a * cx + d * cy + g * cz, b * cx + e * cy + h * cz, c * cx + f * cy + i * cz)
+    lo = _snap3((q[0] - sx / 2, q[1] - sy / 2, q[2] - sz / 2))
+    hi = _snap3((q[0] + sx / 2, q[1] + sy / 2, q[2] + sz / 2))
+    return lo, hi
 
 
 def cylinder(center: Sequence[float], radius: float, height: float, rotation: object = IDENTITY) -> Part:

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import SslangError
-from .geometry import SNAP, Part
+from .geometry import IDENTITY, SNAP, Part, box_faces
 
 if TYPE_CHECKING:
     from manifold3d import Manifold
@@ -37,8 +37,8 @@ def manifold(part: Part, segments: int) -> Manifold:
     """The manifold3d solid of a part, ``segments`` facets round a cylinder."""
     mf = _kernel()
     if part.shape == "box":
-        m = mf.Manifold.cube(part.size, center=True)
-    elif part.shape == "cylinder":
+        return _box(mf, part)
+    if part.shape == "cylinder":
         r, _, h = part.size
         m = mf.Manifold.cylinder(h, r, r, circular_segments=segments, center=True)
     elif part.shape == "prism":
@@ -47,6 +47,31 @@ def manifold(part: Part, segments: int) -> Manifold:
     else:
         raise SslangError(f"unknown part shape {part.shape!r}")
     return m.transform(part.matrix)
+
+
+@lru_cache(maxsize=1)
+def _unit_cube() -> tuple[np.ndarray, np.ndarray]:
+    # The unit cube's corners (0/1 per axis, as booleans) and outward triangles, from the kernel itself.
+    mesh = _kernel().Manifold.cube((1.0, 1.0, 1.0)).to_mesh64()
+    corners = np.asarray(mesh.vert_properties, dtype=float)[:, :3] > 0.5
+    return corners, np.array(mesh.tri_verts, dtype=np.uint64).reshape(-1, 3)  # writable: the kernel asks
+
+
+def _box(mf: ModuleType, part: Part) -> Manifold:
+    """A box built from its snapped corners (:func:`~sslang.mesh.geometry.box_faces`), not from a
+    centred cube moved by its centre: ``centre ± size/2`` is rounded differently for two boxes, and
+    faces that should touch would be an ulp apart (two shells that a float32 reader merges into one
+    non-manifold mesh). Corner coordinates are exact grid values, so touching boxes share them."""
+    corners, tris = _unit_cube()
+    lo, hi = box_faces(part)
+    local = np.where(corners, np.asarray(hi), np.asarray(lo))
+    if part.rotation == IDENTITY:
+        return mf.Manifold(mf.Mesh64(local, tris))
+    (a, b, c), (d, e, f), (g, h, i) = part.rotation
+    if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:  # a mirror turns the faces inside out
+        tris = np.ascontiguousarray(tris[:, ::-1])
+    world = local @ np.asarray(part.rotation, dtype=float).T
+    return mf.Manifold(mf.Mesh64(np.ascontiguousarray(world), tris))
 
 
 def mesh_arrays(solid: Manifold, origin_of: Mapping[int, int], default: int) -> tuple:

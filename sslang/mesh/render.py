@@ -27,14 +27,14 @@ import numpy as np
 
 from ..ase import load_points, load_scene_folder
 from ..errors import SslangError
-from .compiler import CompileOptions, class_color, geometry_table
-from .context import Context
-from .geometry import Part, as_parts
+from .compiler import CompileOptions, class_color, command_color, geometry_parts, geometry_table
+from .context import Context, is_wall_like
+from .geometry import Part
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from ..scene import Scene
+    from ..scene import Entity, Scene
     from .compiler import CompiledScene
 
 __all__ = ["load_points", "plot_plan", "render_3d", "render_folder", "render_plan"]
@@ -65,13 +65,15 @@ def _rgb(c: Sequence[int]) -> tuple[float, float, float]:
 
 def plot_plan(
     ax: Axes, scene: Scene, color: str | None = None, label: str | None = None, *, labels: bool = True
-) -> None:
-    """Draw the floor plan of ``scene`` on ``ax``.
+) -> dict[str, tuple[float, float, float]]:
+    """Draw the floor plan of ``scene`` on ``ax``; returns the colour of each extension command
+    drawn in its own colour (for the legend).
 
     With ``color`` everything is drawn in that one colour (for overlays) and
     ``label`` names the scene in the legend; without, walls are grey, doors
-    brown, windows blue and boxes coloured by class. ``labels`` writes class
-    names at box centres.
+    brown, windows blue, boxes coloured by class and an extension's commands
+    (not walls, not joined to a wall or box) in their ``COLOR``. ``labels``
+    writes class and command names at their centres.
     """
     from matplotlib.patches import Arc, Polygon
 
@@ -86,14 +88,47 @@ def plot_plan(
     first_wall = True
     walls = scene.of("make_wall")
     floor = min((min(float(w["a_z"]), float(w["b_z"])) for w in walls), default=-math.inf)
+    own_style: dict[str, tuple[float, float, float]] = {}
     for e in scene:
         fn = table[e.command]
-        parts = as_parts(fn(e, ctx)) if fn is not None else []
+        parts = geometry_parts(fn, e, ctx) if fn is not None else []
         parts = [p for p in parts if not p.problem()]
         if e.command in ("make_door", "make_window"):
             for p in parts:
                 if p.role == "cut":
                     cut_regions.append((e, p))
+            continue
+        if parts and _drawn_in_own_colour(e, parts):
+            # An extension's command (not a wall, not joined to one): its COLOR, a label, a legend entry.
+            c = color if mono else _rgb(command_color(scene.language, e.command))
+            own_style.setdefault(e.command, c)  # type: ignore[arg-type]
+            high = all(_bottom(p) > floor + OVERHEAD for p in parts)
+            for p in parts:
+                ax.add_patch(
+                    Polygon(
+                        p.footprint(),
+                        closed=True,
+                        fill=not (mono or high),
+                        facecolor=(*_rgb_any(c), 0.45),
+                        edgecolor=c,
+                        lw=1.0,
+                        ls="--" if high else "-",
+                        zorder=z_obj,
+                    )
+                )
+            if labels:
+                pts = np.concatenate([p.footprint() for p in parts])
+                ax.text(
+                    float(pts[:, 0].mean()),
+                    float(pts[:, 1].mean()),
+                    command_label(e.command),
+                    fontsize=6,
+                    ha="center",
+                    va="center",
+                    color="black",
+                    zorder=z_obj + 2,
+                    clip_on=True,
+                )
             continue
         for p in parts:
             if e.command == "make_bbox" or (p.role == "into" and p.targets[0][0] == "make_bbox"):
@@ -192,6 +227,26 @@ def plot_plan(
         ax.add_patch(Arc(hinge_pt, 2 * w, 2 * w, theta1=lo, theta2=hi, color=dc, lw=0.8, ls="--", zorder=z_open + 1))
     ax.set_aspect("equal")
     ax.autoscale_view()
+    return own_style
+
+
+def command_label(command: str) -> str:
+    """How plans name a command: ``make_radiator`` → ``radiator``.
+
+    >>> command_label("make_wall_prim")
+    'wall prim'
+    """
+    return (command[5:] if command.startswith("make_") else command).replace("_", " ")
+
+
+def _drawn_in_own_colour(e: Entity, parts: Sequence[Part]) -> bool:
+    """Whether an entity is drawn in its command's colour: an extension's own command that is
+    not a wall, whose parts are not joined into a wall or an object box."""
+    if not e.decl.extension or e.command in ("make_wall", "make_door", "make_window", "make_bbox"):
+        return False
+    if is_wall_like(e):
+        return False
+    return not any(p.role == "into" and p.targets and p.targets[0][0] in ("make_wall", "make_bbox") for p in parts)
 
 
 def _bottom(p: Part) -> float:
@@ -255,11 +310,14 @@ def render_plan(
         ax.plot(*tr[-1, :2], "s", color=TRAJECTORY, ms=5, zorder=7)
         handles.append(Line2D([], [], color=TRAJECTORY, label="trajectory"))
     if compare is None:
-        plot_plan(ax, scene)
+        own = plot_plan(ax, scene)
         handles += [
             Patch(facecolor=WALL_FILL, edgecolor=WALL_EDGE, label="wall"),
             Line2D([], [], color=DOOR, label="door"),
             Line2D([], [], color=WINDOW, label="window"),
+        ]
+        handles += [
+            Patch(facecolor=(*_rgb_any(c), 0.45), edgecolor=c, label=command_label(cmd)) for cmd, c in own.items()
         ]
         classes = sorted({str(e["class"]) for e in scene.of("make_bbox")})
         handles += [
@@ -295,35 +353,26 @@ def render_3d(
     elev: float = 35.0,
     azim: float = -60.0,
 ) -> Path:
-    """Write a shaded 3D view of a compiled scene (matplotlib: painter's-algorithm artefacts possible)."""
+    """Write a shaded 3D view of a compiled scene.
+
+    matplotlib paints polygons back to front (the painter's algorithm) within one collection,
+    and collections one after the other: every triangle of every node goes into one collection,
+    in depth order, and triangles longer than a small fraction of the scene are split first, so
+    that a long wall does not hide what stands against or hangs on it (:func:`view_triangles`).
+    """
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     plt = _pyplot()
     fig = plt.figure(figsize=(9, 8))
     ax = fig.add_subplot(projection="3d")
-    light = np.array([0.3, -0.5, 0.8])
-    light /= np.linalg.norm(light)
     el, az = np.radians(elev), np.radians(azim)
     eye = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for node in model.nodes.values():
-        tris = node.vertices[node.faces]
-        if len(tris) == 0:
-            continue
-        normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-        norm = np.linalg.norm(normals, axis=1, keepdims=True)
-        normals = normals / np.where(norm > 0, norm, 1)
-        # Back faces drawn over front ones are matplotlib's worst artefact: cull them.
-        front = normals @ eye > 0
-        tris, normals = tris[front], normals[front]
-        shade = 0.55 + 0.45 * np.clip(normals @ light, 0, 1)
-        base = np.asarray(node.color[:3]) / 255
-        alpha = node.color[3] / 255
-        colors = np.c_[np.clip(base[None] * shade[:, None], 0, 1), np.full(len(tris), alpha)]
+    tris, colors, _owner = view_triangles(model, eye)
+    if len(tris):
         ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolors=colors, linewidths=0.3))
-        lo = np.minimum(lo, node.vertices.min(axis=0))
-        hi = np.maximum(hi, node.vertices.max(axis=0))
+    verts = [n.vertices for n in model.nodes.values() if len(n.vertices)]
+    lo = np.min([v.min(axis=0) for v in verts], axis=0) if verts else np.full(3, np.inf)
+    hi = np.max([v.max(axis=0) for v in verts], axis=0) if verts else np.full(3, -np.inf)
     if np.all(np.isfinite(lo)):
         ext = np.maximum(hi - lo, 1e-3)
         ax.set_xlim(lo[0], hi[0])
@@ -339,6 +388,71 @@ def render_3d(
     fig.savefig(out, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+def view_triangles(
+    model: CompiledScene, eye: np.ndarray, *, max_edge: float | None = None
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The front-facing triangles of every node as seen from direction ``eye`` (unit, toward the
+    viewer), shaded, split until no edge is longer than ``max_edge`` (default: 1/25 of the scene's
+    extent, at least 0.1 m) and sorted back to front. Returns (T, 3, 3) triangles, (T, 4) RGBA
+    colours and each triangle's node name.
+
+    >>> from sslang import load_language
+    >>> from sslang.mesh.compiler import compile_scene
+    >>> m = compile_scene(load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, "
+    ...                                        "b_y=0.0, b_z=0.0, height=2.5, thickness=0.2"))
+    >>> tris, colors, names = view_triangles(m, np.array([0.0, -1.0, 0.0]))
+    >>> bool(len(tris) > 2), set(names)
+    (True, {'wall_0'})
+    """
+    light = np.array([0.3, -0.5, 0.8])
+    light /= np.linalg.norm(light)
+    eye = np.asarray(eye, dtype=float)
+    nodes = [n for n in model.nodes.values() if len(n.faces)]
+    if not nodes:
+        return np.zeros((0, 3, 3)), np.zeros((0, 4)), []
+    if max_edge is None:
+        allv = np.concatenate([n.vertices for n in nodes])
+        max_edge = max(0.1, float(np.max(allv.max(axis=0) - allv.min(axis=0))) / 25)
+    out_t, out_c, owner = [], [], []
+    for node in nodes:
+        tris = node.vertices[node.faces]
+        normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = normals / np.where(norm > 0, norm, 1)
+        # Back faces drawn over front ones are matplotlib's worst artefact: cull them.
+        front = normals @ eye > 0
+        tris, normals = _split(tris[front], normals[front], max_edge)
+        shade = 0.55 + 0.45 * np.clip(normals @ light, 0, 1)
+        base = np.asarray(node.color[:3]) / 255
+        alpha = node.color[3] / 255
+        out_t.append(tris)
+        out_c.append(np.c_[np.clip(base[None] * shade[:, None], 0, 1), np.full(len(tris), alpha)])
+        owner += [node.name] * len(tris)
+    tris, colors = np.concatenate(out_t), np.concatenate(out_c)
+    order = np.argsort(tris.mean(axis=1) @ eye, kind="stable")  # far (small) first
+    return tris[order], colors[order], [owner[i] for i in order]
+
+
+def _split(tris: np.ndarray, normals: np.ndarray, max_edge: float, depth: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles split in four (edge midpoints) until no edge is longer than ``max_edge``."""
+    done_t, done_n = [], []
+    for _ in range(depth):
+        if not len(tris):
+            break
+        edges = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=-1).max(axis=1)
+        big = edges > max_edge
+        done_t.append(tris[~big])
+        done_n.append(normals[~big])
+        t, n = tris[big], normals[big]
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        tris = np.concatenate([np.stack(x, axis=1) for x in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+        normals = np.concatenate([n, n, n, n])
+    done_t.append(tris)
+    done_n.append(normals)
+    return np.concatenate(done_t), np.concatenate(done_n)
 
 
 def render_folder(

@@ -32,7 +32,7 @@ import numpy as np
 
 from .matching import TOLERANCE
 
-__all__ = ["average_precision", "greedy_hits"]
+__all__ = ["average_precision", "greedy_hits", "greedy_hits_sparse"]
 
 
 def greedy_hits(iou: np.ndarray, confidences: Sequence[float], thresholds: Sequence[float]) -> np.ndarray:
@@ -55,6 +55,41 @@ def greedy_hits(iou: np.ndarray, confidences: Sequence[float], thresholds: Seque
             if cand[j] >= thr - TOLERANCE:
                 hits[i, t] = True
                 free[j] = False
+    return hits
+
+
+def greedy_hits_sparse(
+    rows: np.ndarray,
+    cols: np.ndarray,
+    ious: np.ndarray,
+    confidences: Sequence[float],
+    thresholds: Sequence[float],
+) -> np.ndarray:
+    """:func:`greedy_hits` from the pairs with a positive IoU only (every other pair has IoU 0):
+    the same flags, at the cost of the candidate pairs rather than N·M.
+
+    >>> import numpy as np
+    >>> greedy_hits_sparse(np.array([0, 1]), np.array([0, 0]), np.array([0.6, 0.9]), [0.2, 0.8], [0.5]).tolist()
+    [[False], [True]]
+    """
+    n = len(confidences)
+    order = np.argsort(-np.asarray(confidences, dtype=float), kind="stable")
+    by_row: list[list[tuple[float, int]]] = [[] for _ in range(n)]
+    for i, j, v in zip(np.asarray(rows).tolist(), np.asarray(cols).tolist(), np.asarray(ious).tolist(), strict=True):
+        by_row[i].append((-v, j))  # best IoU first, then the lowest index, as argmax breaks ties
+    for cands in by_row:
+        cands.sort()
+    hits = np.zeros((n, len(thresholds)), dtype=bool)
+    for t, thr in enumerate(thresholds):
+        taken: set[int] = set()
+        for i in order.tolist():
+            for neg, j in by_row[i]:
+                if j in taken:
+                    continue
+                if -neg >= thr - TOLERANCE:
+                    hits[i, t] = True
+                    taken.add(j)
+                break
     return hits
 
 

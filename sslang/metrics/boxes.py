@@ -21,7 +21,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["box_iou", "iou_matrix", "oriented_box_iou", "polygon_area", "rectangle", "rotation_xyz"]
+__all__ = [
+    "box_iou",
+    "iou_matrix",
+    "oriented_box_iou",
+    "overlap_candidates",
+    "polygon_area",
+    "rectangle",
+    "rotation_xyz",
+]
 
 
 def rectangle(cx: float, cy: float, yaw: float, sx: float, sy: float) -> list[tuple[float, float]]:
@@ -102,11 +110,53 @@ def iou_matrix(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     >>> iou_matrix(np.array([[0, 0, 0, 0, 1, 1, 1.0]]), np.array([[0, 0, 0, 0, 1, 1, 1.0], [5, 0, 0, 0, 1, 1, 1]]))
     array([[1., 0.]])
     """
-    out = np.zeros((len(pred), len(gt)))
-    for i, a in enumerate(np.asarray(pred, dtype=float).tolist()):
-        for j, b in enumerate(np.asarray(gt, dtype=float).tolist()):
-            out[i, j] = box_iou(a, b)
+    p, g = np.asarray(pred, dtype=float).reshape(-1, 7), np.asarray(gt, dtype=float).reshape(-1, 7)
+    out = np.zeros((len(p), len(g)))
+    if not len(p) or not len(g):
+        return out
+    if len(p) * len(g) <= 64:  # a few boxes: box_iou's own early exits beat the vectorized prefilter
+        for i, a in enumerate(p.tolist()):
+            for j, b in enumerate(g.tolist()):
+                out[i, j] = box_iou(a, b)
+        return out
+    rows, cols = overlap_candidates(p, g)
+    pl, gl = p.tolist(), g.tolist()
+    for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
+        out[i, j] = box_iou(pl[i], gl[j])
     return out
+
+
+def overlap_candidates(pred: np.ndarray, gt: np.ndarray, *, tree: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs of boxes (N, 7) and (M, 7) whose circumcircles and z extents overlap: every
+    other pair has IoU 0 (:func:`box_iou`'s own early exits). ``tree``: find them with a k-d tree
+    (for large N·M) instead of a dense test.
+
+    >>> a = np.array([[0, 0, 0, 0, 1, 1, 1.0]])
+    >>> overlap_candidates(a, np.array([[5, 0, 0, 0, 1, 1, 1.0], [0.5, 0, 0, 0, 1, 1, 1]]))
+    (array([0]), array([1]))
+    """
+    rp, rg = np.hypot(pred[:, 4], pred[:, 5]) / 2, np.hypot(gt[:, 4], gt[:, 5]) / 2
+    if tree:
+        import itertools
+
+        from scipy.spatial import cKDTree
+
+        near = cKDTree(gt[:, :2]).query_ball_point(pred[:, :2], r=rp + (rg.max() if len(rg) else 0.0))
+        counts = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(pred))
+        rows = np.repeat(np.arange(len(pred)), counts)
+        cols = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64, count=int(counts.sum()))
+        d = np.hypot(pred[rows, 0] - gt[cols, 0], pred[rows, 1] - gt[cols, 1])
+        ok = d < rp[rows] + rg[cols]
+        dz = np.minimum(pred[rows, 2] + pred[rows, 6] / 2, gt[cols, 2] + gt[cols, 6] / 2) - np.maximum(
+            pred[rows, 2] - pred[rows, 6] / 2, gt[cols, 2] - gt[cols, 6] / 2
+        )
+        ok &= dz > 0
+        return rows[ok], cols[ok]
+    d = np.hypot(pred[:, None, 0] - gt[None, :, 0], pred[:, None, 1] - gt[None, :, 1])
+    dz = np.minimum(pred[:, None, 2] + pred[:, None, 6] / 2, gt[None, :, 2] + gt[None, :, 6] / 2) - np.maximum(
+        pred[:, None, 2] - pred[:, None, 6] / 2, gt[None, :, 2] - gt[None, :, 6] / 2
+    )
+    return np.nonzero((d < rp[:, None] + rg[None, :]) & (dz > 0))
 
 
 def rotation_xyz(ax: float, ay: float, az: float) -> np.ndarray:

@@ -68,15 +68,20 @@ def layout_points(scene: Scene | Sequence[Entity]) -> dict[str, np.ndarray]:
     """
     entities = list(scene)
     walls = [e for e in entities if e.command == "make_wall"]
+    by_id: dict[object, Entity] = {}
+    for w in walls:
+        by_id.setdefault(w.id, w)  # the first wall of an id hosts its openings, as before
     out: dict[str, list[np.ndarray]] = {}
     for e in entities:
         cls = LAYOUT_CLASSES.get(e.command)
         if cls is not None:
-            out.setdefault(cls, []).append(entity_points(e, walls))
+            out.setdefault(cls, []).append(entity_points(e, walls, by_id))
     return {cls: np.stack(v) for cls, v in out.items()}
 
 
-def entity_points(entity: Entity, walls: Sequence[Entity] = ()) -> np.ndarray:
+def entity_points(
+    entity: Entity, walls: Sequence[Entity] = (), by_id: dict[object, Entity] | None = None
+) -> np.ndarray:
     """The point set of one layout entity, shape (K, 3); ``walls`` host doors and windows.
 
     >>> from sslang import load_language
@@ -94,7 +99,7 @@ def entity_points(entity: Entity, walls: Sequence[Entity] = ()) -> np.ndarray:
         return np.stack([a, b, b + up, a + up])
     if cmd in ("make_door", "make_window"):
         c = np.array([p["position_x"], p["position_y"], p["position_z"]], dtype=float)
-        u = _host_direction(c, p["wall0_id"], walls) * (float(p["width"]) / 2)
+        u = _host_direction(c, p["wall0_id"], walls, by_id) * (float(p["width"]) / 2)
         v = _Z * (float(p["height"]) / 2)
         return np.stack([c - u - v, c + u - v, c + u + v, c - u + v])
     if cmd == "make_curved_wall":
@@ -119,9 +124,11 @@ def _cuboid(centre: np.ndarray, size: np.ndarray) -> np.ndarray:
     return centre + signs * (size / 2)
 
 
-def _host_direction(centre: np.ndarray, wall_id: object, walls: Sequence[Entity]) -> np.ndarray:
+def _host_direction(
+    centre: np.ndarray, wall_id: object, walls: Sequence[Entity], by_id: dict[object, Entity] | None = None
+) -> np.ndarray:
     """Unit xy direction of the opening's wall: wall0_id if present, else the nearest wall."""
-    host = next((w for w in walls if w.id == wall_id), None)
+    host = by_id.get(wall_id) if by_id is not None else next((w for w in walls if w.id == wall_id), None)
     if host is None and walls:
         host = min(walls, key=lambda w: _segment_distance(centre[:2], w))
     if host is None:

@@ -31,12 +31,13 @@ from typing import Literal
 import numpy as np
 
 from ..scene import Entity, Scene
-from .ap import average_precision, greedy_hits
-from .boxes import iou_matrix
+from .ap import average_precision, greedy_hits, greedy_hits_sparse
+from .boxes import box_iou, iou_matrix, overlap_candidates
 from .confidence import confidences as read_confidences
 from .layout import THRESHOLDS_CM, match_layout
-from .matching import ClassMatch
-from .objects import IOU_THRESHOLDS, bbox_array, group_boxes, match_objects, match_parts
+from .matching import DENSE_PAIRS, ClassMatch
+from .objects import IOU_THRESHOLDS, bbox_array, group_boxes, match_boxes, match_objects, match_parts
+from .scoring import DerivedGeometry, derived_geometry
 
 __all__ = ["Detections", "Evaluation", "SceneResult", "evaluate", "evaluate_scene"]
 
@@ -62,6 +63,8 @@ class SceneResult:
     parts: dict[str, ClassMatch] | None
     detections: dict[str, Detections] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    #: commands present in the scene that are deliberately not scored: command -> (why, n_gt, n_pred)
+    not_scored: dict[str, tuple[str, int, int]] = field(default_factory=dict)
 
 
 def evaluate_scene(
@@ -89,23 +92,53 @@ def evaluate_scene(
     g = list(gt)
     if pred_confidences is None:
         pred_confidences = read_confidences(pred) if isinstance(pred, Scene) else [None] * len(p)
-    layout = match_layout(p, g)
+    dp, dg = (
+        derived_geometry(pred if isinstance(pred, Scene) else p),
+        derived_geometry(gt if isinstance(gt, Scene) else g),
+    )
+    layout = match_layout(p, g, pred_extra=dp, gt_extra=dg)
     has_boxes = any(e.command == "make_bbox" for e in g)
     has_parts = any(e.command == "make_prim" for e in g)
     score_boxes = has_boxes or unannotated == "score"
-    objects = match_objects(p, g) if score_boxes else None
+    pairs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    objects = match_objects(p, g, keep_pairs=pairs) if score_boxes else None
+    extra = sorted(dp.objects.keys() | dg.objects.keys())
+    if extra:
+        objects = dict(objects or {})
+        for cls in extra:
+            objects[cls] = match_boxes(dp.objects.get(cls, []), dg.objects.get(cls, []))
     parts = match_parts(p, g) if has_parts or unannotated == "score" else None
-    detections = _detections(p, g, pred_confidences) if score_boxes else {}
-    return SceneResult(name, layout, objects, parts, detections, tuple(warnings))
+    detections = _detections(p, g, pred_confidences, pairs) if score_boxes else {}
+    return SceneResult(name, layout, objects, parts, detections, tuple(warnings), _not_scored(dp, dg))
 
 
-def _detections(pred: list[Entity], gt: list[Entity], conf: Sequence[float | None]) -> dict[str, Detections]:
+def _not_scored(pred: DerivedGeometry, gt: DerivedGeometry) -> dict[str, tuple[str, int, int]]:
+    out: dict[str, tuple[str, int, int]] = {}
+    for c in pred.not_scored.keys() | gt.not_scored.keys():
+        why = (gt.not_scored.get(c) or pred.not_scored[c])[0]
+        out[c] = (why, gt.not_scored.get(c, ("", 0))[1], pred.not_scored.get(c, ("", 0))[1])
+    return out
+
+
+def _detections(
+    pred: list[Entity], gt: list[Entity], conf: Sequence[float | None], pairs: dict | None = None
+) -> dict[str, Detections]:
     gp, gg = group_boxes(pred), group_boxes(gt)
     out = {}
     for cls, ip in gp.items():
         ig = gg.get(cls, [])
         c = np.array([np.nan if conf[i] is None else conf[i] for i in ip], dtype=float)
-        if ig:
+        if ig and len(ip) * len(ig) > DENSE_PAIRS:
+            if pairs is not None and cls in pairs:
+                rows, cols, v = pairs[cls]
+            else:
+                a, b = bbox_array(pred[i] for i in ip), bbox_array(gt[i] for i in ig)
+                rows, cols = overlap_candidates(a, b, tree=True)
+                v = np.array([box_iou(a[i], b[j]) for i, j in zip(rows.tolist(), cols.tolist(), strict=True)])
+                keep = v > 0
+                rows, cols, v = rows[keep], cols[keep], v[keep]
+            hits = greedy_hits_sparse(rows, cols, v, np.nan_to_num(c, nan=-np.inf), IOU_THRESHOLDS)
+        elif ig:
             iou = iou_matrix(bbox_array(pred[i] for i in ip), bbox_array(gt[i] for i in ig))
             # Unknown confidences rank last; AP is only reported when none is unknown.
             hits = greedy_hits(iou, np.nan_to_num(c, nan=-np.inf), IOU_THRESHOLDS)
@@ -140,9 +173,21 @@ class Evaluation:
                 "layout": self._group("layout", np.asarray(self.thresholds_cm) / 100.0),
                 "objects": self._group("objects", np.asarray(IOU_THRESHOLDS)),
                 "parts": self._group("parts", np.asarray(IOU_THRESHOLDS)),
+                "not_scored": self._not_scored(),
                 "warnings": list(self.warnings),
             }
         return self._summary
+
+    def _not_scored(self) -> dict[str, dict[str, object]]:
+        """Commands present in the scenes that are deliberately not scored, why, and how many."""
+        out: dict[str, dict[str, object]] = {}
+        for s in self.scenes:
+            for c, (why, n_gt, n_pred) in s.not_scored.items():
+                e = out.setdefault(c, {"reason": why, "n_gt": 0, "n_pred": 0, "scenes": 0})
+                e["n_gt"] = int(e["n_gt"]) + n_gt  # type: ignore[call-overload]
+                e["n_pred"] = int(e["n_pred"]) + n_pred  # type: ignore[call-overload]
+                e["scenes"] = int(e["scenes"]) + 1  # type: ignore[call-overload]
+        return out
 
     def per_scene(self) -> list[dict]:
         """One row per scene: its layout and object scores (None where not scored)."""

@@ -16,16 +16,21 @@ walls, whose sampled points keep their curve order (forwards or backwards).
 
 from __future__ import annotations
 
+import itertools
 from itertools import permutations
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..scene import Entity, Scene
 from .corners import LAYOUT_CLASSES, ORDERED_CLASSES, layout_points
-from .matching import ClassMatch, canonical_order, match
+from .matching import DENSE_PAIRS, TOLERANCE, ClassMatch, canonical_order, match, match_sparse
 
-__all__ = ["THRESHOLDS_CM", "entity_distance", "entity_distances", "match_layout"]
+if TYPE_CHECKING:
+    from .scoring import DerivedGeometry
+
+__all__ = ["THRESHOLDS_CM", "entity_distance", "entity_distances", "match_layout", "pair_distances"]
 
 #: the paper's thresholds for average F1, in centimetres
 THRESHOLDS_CM: tuple[float, ...] = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 15, 25, 30, 50, 75, 100)
@@ -83,8 +88,22 @@ def _quad_distances(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.where(tied, worst, np.inf).min(axis=-1)
 
 
-def match_layout(pred: Scene | list[Entity], gt: Scene | list[Entity]) -> dict[str, ClassMatch]:
+def match_layout(
+    pred: Scene | list[Entity],
+    gt: Scene | list[Entity],
+    *,
+    pred_extra: DerivedGeometry | None = None,
+    gt_extra: DerivedGeometry | None = None,
+    cutoff: float = THRESHOLDS_CM[-1] / 100,
+) -> dict[str, ClassMatch]:
     """Per layout class present in either scene, the Hungarian matching on entity distance (m).
+
+    ``pred_extra`` / ``gt_extra``: the point sets of derived classes (extension commands, see
+    :mod:`sslang.metrics.scoring`). A class with more than
+    :data:`~sslang.metrics.matching.DENSE_PAIRS` pairs is matched sparsely: only pairs whose
+    centroids are within ``cutoff`` (the largest threshold: the centroid distance is a lower
+    bound of the entity distance, so no pair that could pass a threshold is left out), exactly
+    (:func:`~sslang.metrics.matching.match_sparse`).
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -94,15 +113,74 @@ def match_layout(pred: Scene | list[Entity], gt: Scene | list[Entity]) -> dict[s
     (0.03, 1.0, 0.0)
     """
     p, g = layout_points(pred), layout_points(gt)
+    ordered = set(ORDERED_CLASSES)
+    for extra, side in ((pred_extra, p), (gt_extra, g)):
+        if extra is not None:
+            side.update(extra.layout)
+            ordered |= extra.ordered
     out: dict[str, ClassMatch] = {}
     for cls in sorted(p.keys() | g.keys(), key=_class_order):
         pp, gg = p.get(cls), g.get(cls)
         n, m = (0 if pp is None else len(pp)), (0 if gg is None else len(gg))
         if n and m:
-            d = entity_distances(pp, gg, ordered=cls in ORDERED_CLASSES)
-            out[cls] = match(d, n, m, pred_order=_order(pp), gt_order=_order(gg))
+            if pp.shape[1] != gg.shape[1]:  # type: ignore[union-attr]
+                raise ValueError(f"class {cls}: predictions have {pp.shape[1]} points, ground truth {gg.shape[1]}")  # type: ignore[union-attr]
+            if n * m <= DENSE_PAIRS:
+                d = entity_distances(pp, gg, ordered=cls in ordered)  # type: ignore[arg-type]
+                out[cls] = match(d, n, m, pred_order=_order(pp), gt_order=_order(gg))  # type: ignore[arg-type]
+            else:
+                out[cls] = _sparse(pp, gg, cls in ordered, cutoff)  # type: ignore[arg-type]
         else:
             out[cls] = ClassMatch(n, m)
+    return out
+
+
+def _sparse(pp: np.ndarray, gg: np.ndarray, ordered: bool, cutoff: float) -> ClassMatch:
+    from scipy.spatial import cKDTree
+
+    n, m = len(pp), len(gg)
+    near = cKDTree(gg.mean(axis=1)).query_ball_point(pp.mean(axis=1), r=cutoff + TOLERANCE)
+    counts = np.fromiter((len(x) for x in near), dtype=np.int64, count=n)
+    rows = np.repeat(np.arange(n), counts)
+    cols = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64, count=int(counts.sum()))
+    d = pair_distances(pp[rows], gg[cols], ordered=ordered)
+    keep = d <= cutoff + TOLERANCE
+    return match_sparse(rows[keep], cols[keep], d[keep], n, m)
+
+
+def pair_distances(a: np.ndarray, b: np.ndarray, *, ordered: bool = False) -> np.ndarray:
+    """Entity distance of each pair ``a[i]``, ``b[i]`` (both (P, K, 3)): shape (P,).
+
+    >>> import numpy as np
+    >>> q = np.array([[[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]]], dtype=float)
+    >>> pair_distances(q, q[:, ::-1] + 0.5).tolist() == entity_distances(q, q[:, ::-1] + 0.5)[0].tolist()
+    True
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(a) == 0:
+        return np.zeros(0)
+    if ordered:
+        half = a.shape[1] // 2
+        rev = np.r_[np.arange(half)[::-1], np.arange(half, 2 * half)[::-1]]
+        fwd = np.linalg.norm(a - b, axis=-1).max(axis=-1)
+        bwd = np.linalg.norm(a - b[:, rev], axis=-1).max(axis=-1)
+        return np.minimum(fwd, bwd)
+    if a.shape[1] == 4:
+        rows = max(1, _CHUNK // 96)
+        out = []
+        for i in range(0, len(a), rows):
+            d = np.linalg.norm(a[i : i + rows, :, None] - b[i : i + rows, None, :], axis=-1)  # (P, 4, 4)
+            per = d[:, np.arange(4), _PERMS4]  # (P, 24, 4)
+            total, worst = per.sum(axis=-1), per.max(axis=-1)
+            best = total.min(axis=-1, keepdims=True)
+            tied = total <= best + 1e-12 * np.maximum(1.0, best)
+            out.append(np.where(tied, worst, np.inf).min(axis=-1))
+        return np.concatenate(out)
+    out = np.empty(len(a))
+    for i in range(len(a)):
+        d = np.linalg.norm(a[i][:, None] - b[i][None], axis=-1)
+        r, c = linear_sum_assignment(d)
+        out[i] = d[r, c].max()
     return out
 
 

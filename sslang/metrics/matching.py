@@ -113,3 +113,57 @@ def match(
     return ClassMatch(
         n_pred, n_gt, s[rows, cols], tuple(zip(rows.tolist(), cols.tolist(), strict=True)), higher_is_better
     )
+
+
+#: Above this many (prediction, ground truth) pairs in one class, matching is sparse (see
+#: :func:`match_sparse`); at or below it, the dense Hungarian matching of every pair (the paper's).
+DENSE_PAIRS = 250_000
+
+
+def match_sparse(
+    rows: np.ndarray,
+    cols: np.ndarray,
+    values: np.ndarray,
+    n_pred: int,
+    n_gt: int,
+    *,
+    higher_is_better: bool = False,
+) -> ClassMatch:
+    """Exact Hungarian matching restricted to candidate pairs (``rows[k]``, ``cols[k]``, ``values[k]``).
+
+    Pairs that are not candidates cannot be matched, as if the dense matrix held an infinite
+    distance (or an IoU of 0) there: distances give the matching of most candidate pairs and,
+    among those, the least total distance (the dense Hungarian's choice when every pair is a
+    candidate); IoUs give the greatest total IoU. Solved with the sparse Jonker–Volgenant
+    algorithm (scipy's LAPJVsp), each prediction also having a private "unmatched" edge, so
+    large scenes cost about their number of candidate pairs. With a prefilter that keeps every
+    pair that could pass the largest threshold, no true positive is lost; the matched values
+    (median, p90) then cover candidate pairs only.
+
+    >>> m = match_sparse(np.array([0, 1, 1]), np.array([0, 0, 1]), np.array([0.1, 0.05, 0.2]), 2, 3)
+    >>> m.pairs, m.values.tolist()
+    (((0, 0), (1, 1)), [0.1, 0.2])
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+
+    rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+    values = np.asarray(values, dtype=float)
+    if n_pred == 0 or n_gt == 0 or len(rows) == 0:
+        return ClassMatch(n_pred, n_gt, np.zeros(0), (), higher_is_better)
+    # Costs must be non-zero (zero means "no edge"): a distance d costs 1 + d, an IoU v costs 2 - v,
+    # and leaving a prediction unmatched costs more than any edge (distances) or an IoU of 0.
+    if higher_is_better:
+        cost, unmatched = 2.0 - values, 2.0
+    else:
+        cost, unmatched = 1.0 + values, 2.0 + 2.0 * n_pred * (1.0 + float(values.max()))
+    r = np.concatenate([rows, np.arange(n_pred)])
+    c = np.concatenate([cols, n_gt + np.arange(n_pred)])
+    w = np.concatenate([cost, np.full(n_pred, unmatched)])
+    graph = csr_matrix((w, (r, c)), shape=(n_pred, n_gt + n_pred))
+    a, b = min_weight_full_bipartite_matching(graph)
+    real = b < n_gt
+    a, b = a[real], b[real]
+    lookup = dict(zip(zip(rows.tolist(), cols.tolist(), strict=True), values.tolist(), strict=True))
+    vals = np.array([lookup[(i, j)] for i, j in zip(a.tolist(), b.tolist(), strict=True)], dtype=float)
+    return ClassMatch(n_pred, n_gt, vals, tuple(zip(a.tolist(), b.tolist(), strict=True)), higher_is_better)

@@ -16,19 +16,22 @@ by the exact IoU of oriented boxes.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from ..scene import Entity
-from .boxes import box_iou, iou_matrix, oriented_box_iou, rotation_xyz
-from .matching import ClassMatch, canonical_order, match
+from .boxes import box_iou, iou_matrix, oriented_box_iou, overlap_candidates, rotation_xyz
+from .matching import DENSE_PAIRS, ClassMatch, canonical_order, match, match_sparse
+
+Box = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 __all__ = [
     "IOU_THRESHOLDS",
     "bbox_array",
     "group_boxes",
     "group_parts",
+    "match_boxes",
     "match_objects",
     "match_parts",
     "part_iou_matrix",
@@ -72,22 +75,74 @@ def _order(entities: list[Entity]) -> np.ndarray:
     return canonical_order(np.array([[float(e[k]) for k in keys] for e in entities]))  # type: ignore[arg-type]
 
 
-def _match_groups(pred: list[Entity], gt: list[Entity], groups, iou) -> dict[str, ClassMatch]:
+def _match_groups(pred: list[Entity], gt: list[Entity], groups, iou, keep_pairs=None) -> dict[str, ClassMatch]:
     gp, gg = groups(pred), groups(gt)
     out: dict[str, ClassMatch] = {}
     for cls in sorted(gp.keys() | gg.keys()):
         ip, ig = gp.get(cls, []), gg.get(cls, [])
         if ip and ig:
             p, g = [pred[i] for i in ip], [gt[i] for i in ig]
+            if len(p) * len(g) > DENSE_PAIRS and groups is group_boxes:
+                a, b = bbox_array(p), bbox_array(g)
+                rows, cols = overlap_candidates(a, b, tree=True)
+                v = np.array([box_iou(a[i], b[j]) for i, j in zip(rows.tolist(), cols.tolist(), strict=True)])
+                keep = v > 0
+                if keep_pairs is not None:
+                    keep_pairs[cls] = (rows[keep], cols[keep], v[keep])
+                out[cls] = match_sparse(rows[keep], cols[keep], v[keep], len(p), len(g), higher_is_better=True)
+                continue
             out[cls] = match(iou(p, g), len(p), len(g), higher_is_better=True, pred_order=_order(p), gt_order=_order(g))
         else:
             out[cls] = ClassMatch(len(ip), len(ig), higher_is_better=True)
     return out
 
 
-def match_objects(pred: Iterable[Entity], gt: Iterable[Entity]) -> dict[str, ClassMatch]:
-    """Per object class present in either scene, the Hungarian matching on 3D IoU."""
-    return _match_groups(list(pred), list(gt), group_boxes, lambda p, g: iou_matrix(bbox_array(p), bbox_array(g)))
+def match_boxes(pred: Sequence[Box], gt: Sequence[Box]) -> ClassMatch:
+    """The Hungarian matching on 3D IoU of two lists of oriented boxes ``(centre, rotation, size)``
+    (derived classes, :mod:`sslang.metrics.scoring`); pairs whose bounding spheres are apart are
+    never computed (their IoU is 0).
+
+    >>> import numpy as np
+    >>> unit = (np.zeros(3), np.eye(3), np.ones(3))
+    >>> match_boxes([unit], [unit, (np.full(3, 9.0), np.eye(3), np.ones(3))]).values.tolist()
+    [1.0]
+    """
+    from scipy.spatial import cKDTree
+
+    from .scoring import box_iou_any
+
+    n, m = len(pred), len(gt)
+    if not n or not m:
+        return ClassMatch(n, m, higher_is_better=True)
+    cp = np.array([b[0] for b in pred], dtype=float)
+    cg = np.array([b[0] for b in gt], dtype=float)
+    rp = np.array([np.linalg.norm(b[2]) / 2 for b in pred])
+    rg = np.array([np.linalg.norm(b[2]) / 2 for b in gt])
+    near = cKDTree(cg).query_ball_point(cp, r=rp + rg.max())
+    rows, cols, vals = [], [], []
+    for i, js in enumerate(near):
+        for j in js:
+            if np.linalg.norm(cp[i] - cg[j]) < rp[i] + rg[j]:
+                v = box_iou_any(pred[i], gt[j])
+                if v > 0:
+                    rows.append(i)
+                    cols.append(j)
+                    vals.append(v)
+    return match_sparse(np.array(rows), np.array(cols), np.array(vals), n, m, higher_is_better=True)
+
+
+def match_objects(
+    pred: Iterable[Entity], gt: Iterable[Entity], *, keep_pairs: dict | None = None
+) -> dict[str, ClassMatch]:
+    """Per object class present in either scene, the Hungarian matching on 3D IoU.
+
+    A class with more than :data:`~sslang.metrics.matching.DENSE_PAIRS` pairs is matched on its
+    overlapping pairs only (every other pair has IoU 0; the total IoU is the dense optimum);
+    ``keep_pairs`` then receives, per such class, its (rows, cols, IoUs) of overlapping pairs.
+    """
+    return _match_groups(
+        list(pred), list(gt), group_boxes, lambda p, g: iou_matrix(bbox_array(p), bbox_array(g)), keep_pairs
+    )
 
 
 def match_parts(pred: Iterable[Entity], gt: Iterable[Entity]) -> dict[str, ClassMatch]:

@@ -25,8 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import Diagnostic, SceneError
-from ..language import Language, load_language
+from ..errors import Diagnostic, SceneError, SslangError
+from ..language import Language, load_language, read_scene_file
 from ..scene import Scene
 from .confidence import confidences
 from .evaluate import Evaluation, SceneResult, Unannotated, evaluate, evaluate_scene
@@ -90,12 +90,15 @@ def pair_paths(pred: str | Path, gt: str | Path) -> tuple[list[ScenePair], list[
     return pairs, warnings
 
 
-def read_prediction(lang: Language, path: Path | None, *, lenient: bool = False) -> tuple[Scene | None, list[str]]:
-    """A prediction scene, or None (an empty prediction) with warnings; never raises."""
+def read_prediction(
+    lang: Language, path: Path | None, *, lenient: bool = False, trust_pragma: bool = False
+) -> tuple[Scene | None, list[str]]:
+    """A prediction scene (with the extensions its ``# ext:`` comment names), or None (an empty
+    prediction) with warnings; never raises for bad input."""
     if path is None:
         return None, ["prediction missing: scored as empty"]
     try:
-        scene = lang.read_file(path, lenient=lenient)
+        scene = read_scene_file(path, lang, lenient=lenient, trust_pragma=trust_pragma)
     except SceneError as e:
         first = str(e.diagnostics[0]).splitlines()[0] if e.diagnostics else str(e)
         more = f" (and {len(e.diagnostics) - 1} more)" if len(e.diagnostics) > 1 else ""
@@ -116,12 +119,14 @@ def evaluate_paths(
     lenient: bool = False,
     unannotated: Unannotated = "skip",
     on_scene: Callable[[ScenePair, Scene | None, Scene, SceneResult], None] | None = None,
+    trust_pragma: bool = False,
 ) -> Evaluation:
     """Score prediction files against ground-truth files (two files, or two folders).
 
-    ``on_scene`` is called after each scene (e.g. to draw overlays). Raises SceneError with every
-    ground-truth diagnostic when some ground truth is invalid, FileNotFoundError when ``gt`` is
-    missing.
+    ``on_scene`` is called after each scene (e.g. to draw overlays). Files are read with the
+    extensions their ``# ext:`` comments name (``trust_pragma``: and may run the Python of those
+    named by path). Raises SceneError with every ground-truth diagnostic when some ground truth
+    is invalid, FileNotFoundError when ``gt`` is missing, SslangError when it holds no scene.
 
     >>> import tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -133,18 +138,20 @@ def evaluate_paths(
     """
     lang = language or load_language()
     pairs, warnings = pair_paths(pred, gt)
+    if not pairs:
+        raise SslangError(f"{gt}: no ground-truth scene files (*.txt, *.ssl) found; nothing to score")
     results: list[SceneResult] = []
     gt_errors: list[Diagnostic] = []
     for pair in pairs:
         try:
-            gt_scene = lang.read_file(pair.gt)
+            gt_scene = read_scene_file(pair.gt, lang, trust_pragma=trust_pragma)
         except SceneError as e:
             gt_errors.extend(e.diagnostics)
             continue
         except OSError as e:
             gt_errors.append(Diagnostic(str(pair.gt), 0, 0, f"ground truth unreadable: {e.strerror or e}"))
             continue
-        pred_scene, notes = read_prediction(lang, pair.pred, lenient=lenient)
+        pred_scene, notes = read_prediction(lang, pair.pred, lenient=lenient, trust_pragma=trust_pragma)
         conf = None
         if pred_scene is not None:
             try:
@@ -161,6 +168,4 @@ def evaluate_paths(
             on_scene(pair, pred_scene, gt_scene, result)
     if gt_errors:
         raise SceneError(gt_errors)
-    if not pairs:
-        warnings.append(f"{gt}: no scene files found")
     return evaluate(results, warnings)

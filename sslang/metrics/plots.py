@@ -2,7 +2,8 @@
 
 Overlays use the compiler's renderer (``sslang.mesh.render.render_plan``) when it is installed; until
 then, and if it fails, a simple matplotlib top view is drawn here. Either way the ground truth is
-drawn in black and the prediction in red (the renderer's ``scene`` and ``compare`` colours).
+drawn in blue and the prediction in red (the renderer's ``scene`` and ``compare`` colours,
+:data:`~sslang.mesh.render.COMPARE`); a missing prediction is said so in the title.
 """
 
 from __future__ import annotations
@@ -12,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.render import render_plan
+from ..mesh.render import COMPARE, render_plan
 from ..scene import Scene
 from .boxes import rectangle
 from .corners import entity_points, layout_class
 from .evaluate import Evaluation
 
-__all__ = ["plot_f1_curves", "plot_overlay"]
+__all__ = ["OVERLAY_TITLE", "overlay_name", "plot_f1_curves", "plot_overlay"]
 
 _COLOURS = {
     "wall": "tab:blue",
@@ -64,7 +65,7 @@ def plot_f1_curves(ev: Evaluation, out_dir: str | Path) -> list[Path]:
         xlabel="threshold (cm)",
         ylabel="F1",
         ylim=(0, 1.02),
-        title=f"Layout F1, {lay['mean']['scenes']} scenes",
+        title=f"Layout F1, {_scenes(lay['mean']['scenes'])}",
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -77,19 +78,34 @@ def plot_f1_curves(ev: Evaluation, out_dir: str | Path) -> list[Path]:
     return written
 
 
+def _scenes(n: int) -> str:
+    """``1 scene``, ``2 scenes``."""
+    return f"{n} scene" + ("" if n == 1 else "s")
+
+
+#: the title of a scene's overlay
+OVERLAY_TITLE = "{name}: ground truth (blue), prediction (red)"
+
+
 def _object_curves(ev: Evaluation, path: Path, plt) -> Path:
     t = np.linspace(0.05, 0.95, 19)
     curves: dict[str, list[np.ndarray]] = {}
     for s in ev.scenes:
         for cls, m in (s.objects or {}).items():
             curves.setdefault(cls, []).append(m.f1_curve(t))
-    top = sorted(curves, key=lambda c: -len(curves[c]))[:10]  # the classes seen in most scenes
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for cls in top:
-        ax.plot(t, np.mean(curves[cls], axis=0), label=cls)
-    ax.set(xlabel="IoU threshold", ylabel="F1", ylim=(0, 1.02), title="Object F1")
+    # Every class, most frequent first; a legend in columns beside the plot when there are many.
+    order = sorted(curves, key=lambda c: (-len(curves[c]), c))
+    cmap = plt.get_cmap("tab20")
+    fig, ax = plt.subplots(figsize=(6 + 2 * (len(order) > 10), 4))
+    for k, cls in enumerate(order):
+        ls = "-" if k < 20 else "--"
+        ax.plot(t, np.mean(curves[cls], axis=0), label=cls, color=cmap(k % 20), ls=ls)
+    ax.set(xlabel="IoU threshold", ylabel="F1", ylim=(0, 1.02), title=f"Object F1 ({len(order)} classes)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if len(order) > 10:
+        ax.legend(fontsize=6, ncol=1 + len(order) // 20, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    else:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -106,10 +122,14 @@ def overlay_name(name: str) -> str:
 
 
 def plot_overlay(pred: Scene | None, gt: Scene, out_path: str | Path, title: str = "") -> Path:
-    """Draw the prediction over the ground truth (top view) into ``out_path``."""
+    """Draw the prediction over the ground truth (top view) into ``out_path``; ``pred=None`` (a
+    missing or unreadable prediction) draws the ground truth alone and says so in the title."""
     out_path = Path(out_path)
+    if pred is None:
+        title = (title + " — " if title else "") + "no prediction (scored as empty)"
     try:
-        render_plan(gt, out_path, compare=pred, title=title)
+        empty = Scene([], gt.language, filename="<no prediction>")
+        render_plan(gt, out_path, compare=pred if pred is not None else empty, title=title)
         return out_path
     except Exception:  # a renderer failure must not stop an evaluation: fall back
         pass
@@ -125,7 +145,7 @@ def _fallback_overlay(pred: Scene | None, gt: Scene, out_path: Path, title: str)
         walls = scene.of("make_wall")
         for e in scene:
             cls = layout_class(e.command)
-            colour = "k" if is_gt else "tab:red"
+            colour = COMPARE[0] if is_gt else COMPARE[1]
             if cls is not None:
                 pts = entity_points(e, walls)
                 if cls == "curved_wall":
@@ -154,7 +174,7 @@ def _fallback_overlay(pred: Scene | None, gt: Scene, out_path: Path, title: str)
                 xs, ys = zip(*[*r, r[0]], strict=True)
                 ax.plot(xs, ys, color=colour, lw=0.8)
     ax.set_aspect("equal")
-    ax.set_title(title or "ground truth (black) vs prediction (red)", fontsize=9)
+    ax.set_title(title or "ground truth (blue) vs prediction (red)", fontsize=9)
     ax.grid(alpha=0.2)
     fig.tight_layout()
     fig.savefig(out_path, dpi=100)

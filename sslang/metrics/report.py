@@ -14,7 +14,7 @@ import json
 
 from .evaluate import Evaluation
 
-__all__ = ["TABLE_THRESHOLDS_CM", "format_report", "layout_table", "object_table", "to_json"]
+__all__ = ["TABLE_THRESHOLDS_CM", "format_report", "layout_table", "not_scored_table", "object_table", "to_json"]
 
 #: the thresholds printed as rows (JSON has all of them)
 TABLE_THRESHOLDS_CM = (1, 2, 5, 10, 25, 50, 100)
@@ -29,10 +29,20 @@ def _scenes(n: int) -> str:
 
 
 def _rows(header: list[str], rows: list[list[str]], first: int = 30, width: int = 8) -> str:
-    lines = [header[0].ljust(first) + "".join(h.rjust(width) for h in header[1:])]
+    """A table: each column as wide as its widest cell plus two spaces (at least ``width``), so
+    that long class names never run together.
+
+    >>> print(_rows(["t", "window", "curved_wall"], [["a", "1.000", "0.500"]], first=4))
+    t     window  curved_wall
+    -------------------------
+    a      1.000        0.500
+    """
+    first = max(first, *(len(r[0]) + 2 for r in [header, *rows]))
+    widths = [max(width, *(len(r[k]) + 2 for r in [header, *rows] if k < len(r))) for k in range(1, len(header))]
+    lines = [header[0].ljust(first) + "".join(h.rjust(w) for h, w in zip(header[1:], widths, strict=True))]
     lines.append("-" * len(lines[0]))
-    lines += [r[0].ljust(first) + "".join(c.rjust(width) for c in r[1:]) for r in rows]
-    return "\n".join(lines)
+    lines += [r[0].ljust(first) + "".join(c.rjust(w) for c, w in zip(r[1:], widths, strict=False)) for r in rows]
+    return "\n".join(line.rstrip() if i > 1 else line for i, line in enumerate(lines))
 
 
 def layout_table(ev: Evaluation) -> str:
@@ -94,11 +104,29 @@ def object_table(ev: Evaluation, group: str = "objects") -> str:
     return out
 
 
+def not_scored_table(ev: Evaluation) -> str:
+    """The commands present in the scenes that are deliberately not scored, and why ("" if none)."""
+    ns = ev.summary().get("not_scored") or {}
+    if not ns:
+        return ""
+    lines = ["Not scored:"]
+    for c, e in sorted(ns.items()):
+        lines.append(
+            f"  {c}: {e['n_gt']} in ground truth, {e['n_pred']} predicted, in {_scenes(int(e['scenes']))} "
+            f"({e['reason']})"
+        )
+    return "\n".join(lines)
+
+
 def format_report(ev: Evaluation) -> str:
-    """The layout table, then the object table, then parts when any were scored."""
+    """The layout table, then the object table, then parts when any were scored, then the
+    commands not scored."""
     parts = [layout_table(ev), object_table(ev, "objects")]
     if ev.summary()["parts"]["classes"]:
         parts.append(object_table(ev, "parts"))
+    ns = not_scored_table(ev)
+    if ns:
+        parts.append(ns)
     return "\n\n".join(parts) + "\n"
 
 

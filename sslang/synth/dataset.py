@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -31,10 +32,9 @@ from pathlib import Path
 from ..ase import LANGUAGE_FILE, POINTS_FILE, TRAJECTORY_FILE, write_atomic, write_points, write_trajectory
 from ..errors import SslangError
 from ..language import load_language
-from .draft import scene_rng
-from .sampler import sample_scene
-from .simulate import simulate_points
-from .walk import rooms_of, walkthrough
+from ..output import check_folder, is_temporary, remove_stale_temporaries
+from .styles import DEFAULT_STYLE, get_style, make_scene
+from .walk import rooms_of
 
 __all__ = ["FORMAT", "MARKER", "Summary", "generate_scene", "scene_dir", "synthesize"]
 
@@ -62,17 +62,26 @@ class Summary:
 
 
 def generate_scene(
-    root: str | Path, index: int, seed: int, extensions: Sequence[str] = (), *, points: bool = True
+    root: str | Path,
+    index: int,
+    seed: int,
+    extensions: Sequence[str] = (),
+    *,
+    points: bool = True,
+    style: str = DEFAULT_STYLE,
+    objects: str | None = None,
 ) -> dict[str, object]:
-    """Make scene ``index`` of the dataset under ``root``; returns its counts and stage timings."""
+    """Make scene ``index`` of the dataset under ``root``; returns its counts and stage timings.
+
+    ``extensions`` are names or ``.lark`` paths (:attr:`~sslang.language.Language.selection`);
+    the scene file starts with an ``# ext:`` comment naming them, so that every tool reading it
+    finds its language without ``--ext``. ``style`` and ``objects``: :mod:`sslang.synth.styles`.
+    """
     lang = load_language(tuple(extensions))
     timings: dict[str, float] = {}
-    clock = time.perf_counter()
-    scene = sample_scene(lang, seed, index)
-    text = scene.write()
-    traj = walkthrough(scene, scene_rng(seed, index, 2))
-    timings["sampling"] = time.perf_counter() - clock
-    cloud = simulate_points(scene, traj, scene_rng(seed, index, 3), timings=timings) if points else None
+    made = make_scene(get_style(style, objects=objects), lang, seed, index, points=points, timings=timings)
+    scene, traj, cloud = made.target, made.trajectory, made.cloud
+    text = pragma_line(lang.selection) + scene.write()
     clock = time.perf_counter()
     folder = scene_dir(root, index)
     folder.mkdir(parents=True, exist_ok=True)
@@ -98,23 +107,46 @@ def generate_scene(
     return {"index": index, "timings": timings}
 
 
+def pragma_line(selection: Sequence[str]) -> str:
+    """The ``# ext:`` comment naming a selection of extensions ("" for the base language).
+
+    >>> pragma_line(("prim", "/data/ext/stairs.lark"))
+    '# ext: prim /data/ext/stairs.lark\\n'
+    """
+    if not selection:
+        return ""
+    bad = [s for s in selection if not re.fullmatch(r"[\w./\\-]+", s)]
+    if bad:
+        raise SslangError(
+            f"extension path {bad[0]!r} cannot be named in a '# ext:' comment (letters, digits, '_', '.', '/', "
+            "'\\' and '-' only): move the extension to such a path"
+        )
+    return "# ext: " + " ".join(selection) + "\n"
+
+
 def _rooms(scene) -> int:
     return len(rooms_of(scene))
 
 
 def _job(args: tuple) -> dict[str, object]:
-    root, index, seed, extensions, points = args
-    return generate_scene(root, index, seed, extensions, points=points)
+    root, index, seed, extensions, points, style, objects = args
+    return generate_scene(root, index, seed, extensions, points=points, style=style, objects=objects)
 
 
-def _manifest(seed: int, extensions: Sequence[str], points: bool) -> dict[str, object]:
+def _manifest(
+    seed: int, extensions: Sequence[str], points: bool, style: str = DEFAULT_STYLE, objects: str | None = None
+) -> dict[str, object]:
     lang = load_language(tuple(extensions))
+    pragma_line(lang.selection)  # every extension can be named in the scenes' "# ext:" comment
     return {
         "format": FORMAT,
         "seed": seed,
         "language": lang.hash,
-        "extensions": list(lang.extensions),
+        #: names and absolute .lark paths: load_language(manifest["extensions"]) is the same language
+        "extensions": list(lang.selection),
         "points": points,
+        "style": style,
+        "objects": get_style(style, objects=objects).objects,
     }
 
 
@@ -124,8 +156,8 @@ def _check_target(root: Path, want: dict[str, object]) -> None:
         return
     if not root.is_dir():
         raise SslangError(f"{root}: exists and is not a folder")
-    if not any(root.iterdir()):
-        return
+    if not any(not is_temporary(p.name) for p in root.iterdir()):
+        return  # empty, or only what a run killed while writing its first manifest left
     m = root / MANIFEST
     if not m.is_file():
         raise SslangError(f"{root}: not empty and not an sslang dataset (no {MANIFEST}); refusing to write there")
@@ -135,7 +167,14 @@ def _check_target(root: Path, want: dict[str, object]) -> None:
         raise SslangError(f"{m}: unreadable ({e}); refusing to write there") from None
     if have.get("format") != FORMAT:
         raise SslangError(f"{root}: not an sslang dataset ({MANIFEST} has format {have.get('format')!r})")
-    for key in ("seed", "language", "points"):
+    if have.get("language") != want["language"] and have.get("extensions") == want["extensions"]:
+        raise SslangError(
+            f"{root}: the language changed since this dataset was started: the same extensions "
+            f"({', '.join(want['extensions']) or 'base'}) now have other declarations or module source "
+            f"(hash {str(have.get('language'))[:12]} in {MANIFEST}, {str(want['language'])[:12]} now). Resuming would "
+            "mix scenes of the old and new samplers: use another --out, or restore the extension"
+        )
+    for key in ("seed", "language", "points", "style", "objects"):
         if have.get(key) != want[key]:
             raise SslangError(
                 f"{root}: a dataset made with {key}={have.get(key)!r}; this run has {key}={want[key]!r} "
@@ -170,6 +209,8 @@ def synthesize(
     shard: tuple[int, int] = (0, 1),
     points: bool = True,
     progress: bool = True,
+    style: str = DEFAULT_STYLE,
+    objects: str | None = None,
 ) -> Summary:
     """Make scenes ``0 .. scenes-1`` (those of ``shard`` = (k, n): every index ≡ k mod n) under ``out``.
 
@@ -181,15 +222,19 @@ def synthesize(
     if scenes < 0:
         raise SslangError(f"scenes must be >= 0 (got {scenes})")
     root = Path(out)
-    base = _manifest(seed, extensions, points)
+    base = _manifest(seed, extensions, points, style, objects)
     _check_target(root, base)
-    root.mkdir(parents=True, exist_ok=True)
+    check_folder(root)  # made with its parents; OutputError (not a traceback) when it cannot be written
     if not (root / MANIFEST).exists():
         _write_manifest(root, base)
     mine = [i for i in range(scenes) if i % n == k]
     todo = [i for i in mine if not (scene_dir(root, i) / MARKER).is_file()]
+    # A kill mid-write leaves .NAME.tmpPID files: in the root, or in a scene not finished (its marker
+    # is written last). Remove those whose process is gone (a live shard's are its own).
+    for folder in (root, *(scene_dir(root, i) for i in todo)):
+        remove_stale_temporaries(folder)
     summary = Summary(skipped=len(mine) - len(todo))
-    jobs = [(str(root), i, seed, tuple(base["extensions"]), points) for i in todo]  # type: ignore[arg-type]
+    jobs = [(str(root), i, seed, tuple(base["extensions"]), points, style, objects) for i in todo]  # type: ignore[arg-type]
     bar = None
     if progress:
         from tqdm import tqdm

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import SslangError
+from ..errors import SslangError, suggest
 from ..scene import Entity
 
 if TYPE_CHECKING:
@@ -60,9 +60,23 @@ class Draft:
         """Add an entity of ``command``; its own id (if it has one) is the command's next.
 
         ``key`` names the plan element it comes from, so other commands find its id
-        (:meth:`id_of`). Optional parameters left out take their defaults.
+        (:meth:`id_of`). Optional parameters left out take their defaults; aliases
+        (``wall_id`` for ``wall0_id``) are accepted. An unknown key is an SslangError naming
+        it and the closest key; a missing required one names it too.
         """
         decl = self.language.command(command)
+        unknown = [k for k in values if decl.param(k) is None]
+        if unknown:
+            hint = suggest(unknown[0], list(decl.keys))
+            raise SslangError(
+                f"draft.add({command!r}, ...): {command} has no parameter '{unknown[0]}'"
+                + (f"; {hint}" if hint else "")
+                + f" (its parameters: {', '.join(decl.keys)})"
+            )
+        values = {decl.param(k).key: v for k, v in values.items()}  # type: ignore[union-attr]  # aliases
+        missing = [p.key for p in decl.params if not p.optional and p.key not in values and p is not decl.ident]
+        if missing:
+            raise SslangError(f"draft.add({command!r}, ...): missing {', '.join(k + '=' for k in missing)}")
         ident = decl.ident
         if ident is not None and ident.key not in values:
             n = self._next.get(command, ident.type.first)  # type: ignore[attr-defined]
@@ -82,6 +96,7 @@ class Draft:
             raise SslangError(f"sampler: no {command} was emitted for {key!r}") from None
 
     def emitted(self, command: str) -> list[Entity]:
+        """The entities of ``command`` emitted so far, in order."""
         return [e for e in self.entities if e.command == command]
 
 
@@ -99,7 +114,8 @@ def rounded(x: float) -> float:
 def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
     """The random stream ``stream`` of scene ``index`` of a dataset seeded ``seed``.
 
-    Streams: 0 layout, 1 emission, 2 trajectory, 3 point cloud, 4 the extensions' plan hooks.
+    Streams: 0 layout, 1 emission, 2 trajectory, 3 point cloud, 4 the extensions' plan hooks,
+    5 the style's target conventions (:mod:`sslang.synth.styles`).
     Nothing else feeds a scene.
 
     >>> float(scene_rng(1, 2).random()) == float(scene_rng(1, 2).random())

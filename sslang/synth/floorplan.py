@@ -11,11 +11,14 @@ grid (rectangles, L and U shapes), some exterior corners are cut diagonally
 and some plans are turned by an arbitrary angle (non-Manhattan walls); every
 room has its own walls, so a partition is two parallel walls ``GAP`` apart and
 a door through it names both; doors and windows in an outside wall name one
-wall and ``wall1_id=-1``; all walls share one height.
+wall and ``wall1_id=-1``; all walls share one height. The sizes, counts and
+probabilities are :class:`PlanOptions`: its defaults are the ``ase`` style's
+(few large rooms), :data:`~sslang.synth.plan.APARTMENT_PLAN` the ``apartment``
+style's (:mod:`sslang.synth.styles`).
 
 >>> import numpy as np
 >>> plan = sample_plan(np.random.default_rng(7), PlanOptions(min_rooms=3, max_rooms=3))
->>> len(plan.rooms), all(w.length > 0.5 for w in plan.walls), 2.4 <= plan.height <= 3.5
+>>> len(plan.rooms), all(w.length > 0.5 for w in plan.walls), 2.8 <= plan.height <= 4.0
 (3, True, True)
 """
 
@@ -44,13 +47,19 @@ __all__ = ["GAP", "SAMPLER", "Item", "Opening", "Plan", "PlanOptions", "Room", "
 def sample_plan(rng: np.random.Generator, options: PlanOptions | None = None) -> Plan:
     """A random layout, furnished unless ``options.furnish`` is False (see the module docstring)."""
     opts = options or PlanOptions()
-    n = int(rng.integers(opts.min_rooms, opts.max_rooms + 1))
+    span = opts.max_rooms - opts.min_rooms + 1
+    if opts.room_weights is None or len(opts.room_weights) != span:
+        n = int(rng.integers(opts.min_rooms, opts.max_rooms + 1))
+    else:
+        w = np.asarray(opts.room_weights, dtype=float)
+        n = opts.min_rooms + int(rng.choice(len(w), p=w / w.sum()))
     height = float(rng.uniform(opts.min_height, opts.max_height))
+    gap = opts.gap[0] if opts.gap[0] == opts.gap[1] else _uniform(rng, *opts.gap)
     for _attempt in range(50):
         outlines = _room_outlines(rng, n, opts)
         if outlines is None:
             continue
-        plan = _walls_and_openings(rng, outlines, height, opts)
+        plan = _walls_and_openings(rng, outlines, height, opts, gap)
         if plan is not None:
             break
     else:  # pragma: no cover - 50 failures in a row would be a bug in the layout rules
@@ -164,8 +173,9 @@ def _chamfer(rng: np.random.Generator, rooms: list[Polygon]) -> list[Polygon]:
         if not cands:
             break
         k, v, e1, e2 = cands[int(rng.integers(len(cands)))]
-        l1 = float(rng.uniform(0.5, min(1.6, 0.4 * np.hypot(*e1))))
-        l2 = float(rng.uniform(0.5, min(1.6, 0.4 * np.hypot(*e2))))
+        # (short edges get the shortest cut: U(0.5, 0.4 * length) would be empty)
+        l1 = _uniform(rng, 0.5, min(1.6, 0.4 * np.hypot(*e1)))
+        l2 = _uniform(rng, 0.5, min(1.6, 0.4 * np.hypot(*e2)))
         v = np.array(v)
         tri = Polygon([v, v + e1 / np.hypot(*e1) * l1, v + e2 / np.hypot(*e2) * l2])
         cut = out[k].difference(tri)
@@ -178,12 +188,12 @@ def _chamfer(rng: np.random.Generator, rooms: list[Polygon]) -> list[Polygon]:
 
 
 def _walls_and_openings(
-    rng: np.random.Generator, outlines: list[Polygon], height: float, opts: PlanOptions
+    rng: np.random.Generator, outlines: list[Polygon], height: float, opts: PlanOptions, gap: float = GAP
 ) -> Plan | None:
     rooms: list[Room] = []
     walls: list[Wall] = []
     for k, outline in enumerate(outlines):
-        inner = outline.buffer(-GAP / 2, join_style="mitre", mitre_limit=10.0) if len(outlines) > 1 else outline
+        inner = outline.buffer(-gap / 2, join_style="mitre", mitre_limit=10.0) if len(outlines) > 1 else outline
         if not isinstance(inner, Polygon) or inner.is_empty or inner.interiors:
             return None
         pts = _ring(orient(inner, -1.0))  # clockwise, as ASE writes walls
@@ -194,22 +204,25 @@ def _walls_and_openings(
             a, b = np.array(p, dtype=float), np.array(pts[(i + 1) % len(pts)], dtype=float)
             if np.hypot(*(b - a)) < 0.3:
                 return None  # a sliver wall: the inset folded a corner
+            if np.hypot(*(b - a)) > opts.max_wall:
+                return None
             ids.append(len(walls))
             walls.append(Wall(k, a, b))
         rooms.append(Room(Polygon(pts), ids, outline=outline))
     for w in walls:
         others = unary_union([o for j, o in enumerate(outlines) if j != w.room])
-        probe = LineString([w.a - w.inward * (GAP / 2 + 0.03), w.b - w.inward * (GAP / 2 + 0.03)])
+        probe = LineString([w.a - w.inward * (gap / 2 + 0.03), w.b - w.inward * (gap / 2 + 0.03)])
         outside = probe if others.is_empty else probe.difference(others)
         for piece in getattr(outside, "geoms", [outside]):
             if piece.is_empty or piece.length < 1e-3:
                 continue
-            s = sorted(float(np.dot(np.asarray(c) - (w.a - w.inward * (GAP / 2 + 0.03)), w.u)) for c in piece.coords)
+            s = sorted(float(np.dot(np.asarray(c) - (w.a - w.inward * (gap / 2 + 0.03)), w.u)) for c in piece.coords)
             w.exterior.append((max(0.0, s[0]), min(w.length, s[-1])))
-    plan = Plan(rooms, walls, [], height, occupied=[[] for _ in rooms])
+    plan = Plan(rooms, walls, [], height, occupied=[[] for _ in rooms], gap=gap)
     if not _interior_doors(rng, plan, outlines, opts):
         return None
-    _exterior_openings(rng, plan)
+    if not _exterior_openings(rng, plan, opts):
+        return None
     return plan
 
 
@@ -239,23 +252,39 @@ def _interior_doors(rng: np.random.Generator, plan: Plan, outlines: list[Polygon
         joined = root(i) != root(j)
         if not joined and rng.random() >= opts.p_extra_door:
             continue
-        if _door_between(rng, plan, i, j, pieces) and joined:
+        if _door_between(rng, plan, i, j, pieces, opts) and joined:
             parent[root(i)] = root(j)
     return len({root(k) for k in range(n)}) == 1
 
 
-def _door_size(rng: np.random.Generator, height: float, room: float) -> tuple[float, float]:
-    # Most doors are single leaves; ASE also has wide openings (1.7-1.9 m).
-    w = float(rng.uniform(0.8, 1.05) if rng.random() < 0.65 else rng.uniform(1.05, 1.9))
-    h = float(rng.uniform(1.95, min(2.3, height - 0.15)))
+def _mixture(rng: np.random.Generator, parts: tuple[tuple[float, float, float], ...], most: float) -> float:
+    """A draw from a mixture of uniforms ``((weight, low, high), ...)``, at most ``most`` (not below a
+    component's low)."""
+    _w, lo, hi = parts[0]
+    if len(parts) > 1:
+        u, acc = float(rng.random()), 0.0
+        total = sum(p[0] for p in parts)
+        for weight, lo, hi in parts:  # noqa: B007 - the last component takes what rounding leaves
+            acc += weight / total
+            if u < acc:
+                break
+    return _uniform(rng, lo, min(hi, max(lo + 0.01, most)))
+
+
+def _door_size(rng: np.random.Generator, height: float, room: float, opts: PlanOptions) -> tuple[float, float]:
+    # Apartment: most doors are single leaves, some wide openings (1.7-1.9 m); ASE: 1.0-1.95 m.
+    w = _mixture(rng, opts.door_widths, math.inf)
+    h = _uniform(rng, opts.door_height[0], min(opts.door_height[1], height - 0.15))
     return min(w, room), h
 
 
-def _door_between(rng: np.random.Generator, plan: Plan, i: int, j: int, pieces: list[LineString]) -> bool:
+def _door_between(
+    rng: np.random.Generator, plan: Plan, i: int, j: int, pieces: list[LineString], opts: PlanOptions
+) -> bool:
     for _ in range(8):
         piece = pieces[int(rng.integers(len(pieces)))]
-        w, h = _door_size(rng, plan.height, piece.length - 2 * MARGIN - 0.2)
-        if w < 0.7:
+        w, h = _door_size(rng, plan.height, piece.length - 2 * MARGIN - 0.2, opts)
+        if w < opts.min_door_width:
             continue
         t = _uniform(rng, MARGIN + 0.1 + w / 2, piece.length - MARGIN - 0.1 - w / 2)
         c = np.asarray(piece.interpolate(t).coords[0])
@@ -266,7 +295,7 @@ def _door_between(rng: np.random.Generator, plan: Plan, i: int, j: int, pieces: 
                 wall = plan.walls[wid]
                 s = float(np.dot(c - wall.a, wall.u))
                 d = float(np.dot(c - wall.a, wall.inward))
-                if abs(d + GAP / 2) < 1e-3 and wall.is_free(s - w / 2, s + w / 2):
+                if abs(d + plan.gap / 2) < 1e-3 and wall.is_free(s - w / 2, s + w / 2):
                     best = (wid, s)
             if best is None:
                 break
@@ -280,31 +309,38 @@ def _door_between(rng: np.random.Generator, plan: Plan, i: int, j: int, pieces: 
     return False
 
 
-def _exterior_openings(rng: np.random.Generator, plan: Plan) -> None:
+def _exterior_openings(rng: np.random.Generator, plan: Plan, opts: PlanOptions) -> bool:
+    """Doors and windows in outside walls; False when fewer than ``opts.min_exterior_doors`` fit."""
     H = plan.height
     outside = [k for k, w in enumerate(plan.walls) if w.exterior]
-    n_doors = int(rng.choice([0, 1, 1, 1, 1, 1, 1, 2, 2, 2]))
+    n_doors = int(rng.choice(list(opts.exterior_doors)))
+    placed_doors = 0
     for _ in range(n_doors):
-        for _try in range(10):
+        for _try in range(10 if opts.min_exterior_doors == 0 else 30):
             if not outside:
                 break
             wid = outside[int(rng.integers(len(outside)))]
             wall = plan.walls[wid]
-            w, h = _door_size(rng, H, wall.length - 2 * MARGIN)
-            placed = _on_wall(rng, plan, wid, w, "door", 0.0, h)
+            w, h = _door_size(rng, H, wall.length - 2 * MARGIN, opts)
+            placed = w >= opts.min_exterior_door_width and _on_wall(rng, plan, wid, w, "door", 0.0, h)
             if placed:
+                placed_doors += 1
                 break
+    if placed_doors < min(opts.min_exterior_doors, n_doors):
+        return False
+    (s_lo, s_hi), (h_lo, h_hi) = opts.window_sill, opts.window_height
     for wid in outside:
         wall = plan.walls[wid]
         ext = sum(e1 - e0 for e0, e1 in wall.exterior)
-        count = int(rng.random() < 0.6) + int(ext > 5.0 and rng.random() < 0.5)
+        count = int(rng.random() < opts.p_window) + int(ext > 5.0 and rng.random() < opts.p_second_window)
         for _ in range(count):
             for _try in range(6):
-                w = float(rng.uniform(0.6, min(2.6, max(0.61, ext - 2 * MARGIN))))
-                h = float(rng.uniform(0.8, min(2.3, H - 0.4)))
-                bottom = float(rng.uniform(0.1, max(0.11, min(1.1, H - 0.1 - h))))
+                w = _mixture(rng, opts.window_widths, ext - 2 * MARGIN)
+                h = _uniform(rng, h_lo, min(h_hi, H - 0.4))
+                bottom = _uniform(rng, s_lo, max(s_lo + 0.01, min(s_hi, H - 0.1 - h)))
                 if _on_wall(rng, plan, wid, w, "window", bottom, h):
                     break
+    return True
 
 
 def _on_wall(rng: np.random.Generator, plan: Plan, wid: int, w: float, kind: str, bottom: float, h: float) -> bool:

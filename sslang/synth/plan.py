@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from shapely.geometry import Polygon
 
-__all__ = ["GAP", "MARGIN", "Item", "Opening", "Plan", "PlanOptions", "Room", "Wall"]
+__all__ = ["APARTMENT_PLAN", "GAP", "MARGIN", "Item", "Opening", "Plan", "PlanOptions", "Room", "Wall"]
 
 #: Distance (m) between the two walls of a partition, as in ASE.
 GAP = 0.15
@@ -26,17 +26,64 @@ MARGIN = 0.2
 
 @dataclass(frozen=True)
 class PlanOptions:
-    """What layouts look like (defaults: ASE-like apartments)."""
+    """What layouts look like: the distributions a style draws plans from.
+
+    The defaults are the ``ase`` style's (:mod:`sslang.synth.styles`), calibrated on ASE's
+    ground truth; the ``apartment`` style is today's grid of small rooms. Ranges are uniform;
+    ``door_widths`` / ``window_widths`` are mixtures ``((weight, low, high), ...)``.
+    """
 
     min_rooms: int = 1
-    max_rooms: int = 10
-    min_height: float = 2.4  # m, the scene's single wall height
-    max_height: float = 3.5
-    cell: tuple[float, float] = (1.9, 3.9)  # m, side lengths of the grid cells rooms are made of
-    p_chamfer: float = 0.35  # a plan has diagonally cut corners
-    p_rotate: float = 0.25  # a plan is turned by an arbitrary angle
-    p_extra_door: float = 0.25  # a second route between rooms that already connect
+    max_rooms: int = 5
+    #: probability of each room count min_rooms..max_rooms (None, or another number of them: uniform)
+    room_weights: tuple[float, ...] | None = (0.3, 0.36, 0.17, 0.1, 0.07)
+    min_height: float = 2.8  # m, the scene's single wall height
+    max_height: float = 4.0
+    cell: tuple[float, float] = (3.0, 6.2)  # m, side lengths of the grid cells rooms are made of
+    p_chamfer: float = 0.03  # a plan has diagonally cut corners
+    p_rotate: float = 0.02  # a plan is turned by an arbitrary angle
+    p_extra_door: float = 0.1  # a second route between rooms that already connect
+    gap: tuple[float, float] = (0.114, 0.169)  # m, distance between the two walls of a partition (per scene)
+    door_widths: tuple[tuple[float, float, float], ...] = ((0.55, 1.0, 1.45), (0.45, 1.45, 1.95))
+    door_height: tuple[float, float] = (1.92, 2.06)  # m, at most the wall height - 0.15
+    min_door_width: float = 1.0  # m: narrower doors (where a partition is short) are not placed
+    min_exterior_door_width: float = 1.0  # m, the same for doors to the outside
+    exterior_doors: tuple[int, ...] = (1, 1, 1, 1, 1, 2, 2, 3)  # drawn from, per scene
+    min_exterior_doors: int = 1  # a plan that cannot place this many is redrawn
+    window_widths: tuple[tuple[float, float, float], ...] = ((0.9, 1.0, 2.8), (0.1, 2.8, 5.0))
+    window_height: tuple[float, float] = (1.2, 2.9)  # m, at most the wall height - 0.4
+    window_sill: tuple[float, float] = (0.05, 1.0)  # m above the floor
+    p_window: float = 0.45  # an outside wall has a window
+    p_second_window: float = 0.3  # ... and a second one, when more than 5 m of it face outside
+    max_wall: float = 16.0  # m: a plan with a longer wall is redrawn
     furnish: bool = True
+
+
+#: Today's generator: grids of small rooms (the ``apartment`` style's layouts).
+APARTMENT_PLAN = PlanOptions(
+    min_rooms=1,
+    max_rooms=10,
+    room_weights=None,
+    min_height=2.4,
+    max_height=3.5,
+    cell=(1.9, 3.9),
+    p_chamfer=0.35,
+    p_rotate=0.25,
+    p_extra_door=0.25,
+    gap=(GAP, GAP),
+    door_widths=((0.65, 0.8, 1.05), (0.35, 1.05, 1.9)),
+    door_height=(1.95, 2.3),
+    min_door_width=0.7,
+    min_exterior_door_width=0.0,
+    exterior_doors=(0, 1, 1, 1, 1, 1, 1, 2, 2, 2),
+    min_exterior_doors=0,
+    window_widths=((1.0, 0.6, 2.6),),
+    window_height=(0.8, 2.3),
+    window_sill=(0.1, 1.1),
+    p_window=0.6,
+    p_second_window=0.5,
+    max_wall=float("inf"),
+)
 
 
 @dataclass
@@ -145,6 +192,8 @@ class Plan:
     openings: list[Opening]
     height: float
     items: list[Item] = field(default_factory=list)
+    #: distance between the two walls of a partition
+    gap: float = GAP
     extras: dict[str, list[dict[str, object]]] = field(default_factory=dict)
     #: per room: (footprint, z0, z1) of everything placed, and of the space doors and windows need
     occupied: list[list[tuple[Polygon, float, float]]] = field(default_factory=list)

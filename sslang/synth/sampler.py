@@ -30,11 +30,12 @@ True
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
 from ..errors import SslangError
+from ..language import user_code_failure
 from ..scene import Scene
 from ..values import Ref
 from . import floorplan
@@ -86,9 +87,9 @@ def sample_scene(language: Language, seed: int, index: int = 0, options: SampleO
     table = sampler_table(language)
     plan = sample_plan(scene_rng(seed, index, 0), opts.plan or PlanOptions())
     hooks = Draft(language, plan, scene_rng(seed, index, 4))
-    for s in table.values():
+    for command, s in table.items():
         if s.plan is not None:
-            s.plan(hooks)
+            _run(s.plan, hooks, command, "plan", seed, index)
     draft = _emit(language, plan, table, seed, index)
     tok = language.tokenizer("native")
     cost = _costs(draft, tok)
@@ -118,9 +119,21 @@ def sample_scene(language: Language, seed: int, index: int = 0, options: SampleO
 
 def _emit(language: Language, plan: Plan, table: Mapping[str, Sampler], seed: int, index: int) -> Draft:
     draft = Draft(language, plan, scene_rng(seed, index, 1))
-    for s in table.values():
-        s.emit(draft)
+    for command, s in table.items():
+        _run(s.emit, draft, command, "emit", seed, index)
     return draft
+
+
+def _run(fn: Callable[[Draft], None], draft: Draft, command: str, step: str, seed: int, index: int) -> None:
+    """Run one sampler function; what goes wrong in it (user code) is an SslangError naming the
+    command, the scene (seed and index) and the function's file and line; the original exception
+    is chained (``sslang --debug`` prints it)."""
+    try:
+        fn(draft)
+    except SslangError as e:
+        raise SslangError(f"seed {seed} scene {index}: {command}: SAMPLER {step}: {e}") from e
+    except Exception as e:
+        raise SslangError(f"seed {seed} scene {index}: {command}: SAMPLER {step} raised {user_code_failure(e)}") from e
 
 
 def _costs(draft: Draft, tok: object) -> dict[object, int]:

@@ -1,0 +1,167 @@
+"""``sslang predict`` end to end, with the shipped model (or ``$SSLANG_BENCH_MODEL``).
+
+Rows (see benchmarks/run.py):
+- per ASE-size scene, end to end (read the points, filter, voxelize, encode, decode, write the
+  text), batch 1, greedy: sslang's loop (KV cache, forced tokens skip the model) against the
+  release's loop on the same weights (batch 1, no cache, the whole prefix re-run every step, the
+  model called for every token). Both run under the same mask and give the same tokens (checked);
+- decode throughput at batch 8 (scenes/s, 8 scenes), against the same scenes one at a time;
+- the mask's share of a decode step, measured directly: the steps of the decoded scenes replayed,
+  once through the model alone (cached steps) and once through the automaton alone (apply + advance).
+
+The scenes are ``sslang synth --style ase`` scenes (ASE-size: several rooms, ~100k points), made
+in a temporary folder unless ``$SSLANG_BENCH_SCENES`` names a folder of scene folders.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _scenes(n: int) -> list[Path]:
+    root = os.environ.get("SSLANG_BENCH_SCENES")
+    if root:
+        folders = sorted(p.parent for p in Path(root).glob("*/semidense_points.csv.gz"))
+        if len(folders) >= n:
+            return folders[:n]
+    from sslang.synth.dataset import synthesize
+
+    out = Path(tempfile.mkdtemp(prefix="bench_predict_")) / "data"
+    synthesize(out, n, 4242, (), progress=False)
+    return sorted(p.parent for p in out.glob("*/semidense_points.csv.gz"))
+
+
+def _model_path() -> Path:
+    from sslang.cli.predict import default_model
+
+    env = os.environ.get("SSLANG_BENCH_MODEL")
+    return Path(env) if env else default_model()
+
+
+def run(quick: bool = False) -> list[dict[str, Any]]:
+    import torch
+
+    from sslang.cli.predict import Source, coordinate_reach, load_cloud, scene_text
+    from sslang.decoding import GREEDY, decode
+    from sslang.neural.inference import Predictor, voxel_batch
+
+    # one thread unless OMP_NUM_THREADS says otherwise: on a shared 2-core machine two threads spin
+    threads = int(os.environ.get("OMP_NUM_THREADS", "1"))
+    torch.set_num_threads(threads)
+    n = 2 if quick else 4
+    many = _scenes(4 if quick else 8)  # the batch-8 throughput needs 8 scenes
+    folders = many[:n]
+    path = _model_path()
+    pred = Predictor.from_checkpoint(path)
+    lang, model, auto = pred.language, pred.model, pred.automaton
+    reach = coordinate_reach(lang, pred.profile)
+    cap = 400 if quick else None
+    out_dir = Path(tempfile.mkdtemp(prefix="bench_predict_out_"))
+    rows: list[dict[str, Any]] = []
+    name = f"{path.name}, {len(folders)} ASE-style scenes, {threads} thread(s)"
+
+    def ours(folder: Path) -> tuple[float, np.ndarray]:
+        t0 = time.perf_counter()
+        pts, _ = load_cloud(Source(folder.name, folder, "folder"), reach)
+        [p] = pred.predict([pts], sampling=GREEDY, max_tokens=cap, batch_size=1)
+        (out_dir / f"{folder.name}.txt").write_text(scene_text(p.scene, p.entity_logprobs))
+        return time.perf_counter() - t0, p.tokens
+
+    @torch.no_grad()
+    def release(folder: Path) -> tuple[float, np.ndarray]:
+        t0 = time.perf_counter()
+        pts, _ = load_cloud(Source(folder.name, folder, "folder"), reach)
+        v = pred.voxelize(pts)
+        memory, mask = model.encode(voxel_batch([v]))
+        step = model.step_function(memory, mask, use_cache=False)
+        length = min(cap or model.config.max_length, model.config.max_length, auto.max_length)
+        dec = decode(step, auto, 1, max_length=length, sampling=GREEDY, skip_forced=False, origin=[tuple(v.origin)])
+        scene = auto.tokenizer.detokenize(dec.tokens[0], tuple(v.origin))
+        (out_dir / f"{folder.name}.release.txt").write_text(scene_text(scene, dec.entity_logprobs[0]))
+        return time.perf_counter() - t0, dec.tokens[0]
+
+    ours(folders[0])  # warm-up (tables, allocator)
+    t_ours, t_rel, same, lengths = [], [], 0, []
+    for f in folders:
+        a, ta = ours(f)
+        b, tb = release(f)
+        t_ours.append(a)
+        t_rel.append(b)
+        lengths.append(len(ta))
+        same += int(np.array_equal(ta, tb))
+    mo, mr = float(np.mean(t_ours)), float(np.mean(t_rel))
+    rows.append(
+        {
+            "benchmark": "predict end to end, batch 1",
+            "metric": f"s a scene ({name}, {np.mean(lengths):.0f} tokens on average, {same}/{len(folders)} identical)",
+            "value": mo,
+            "unit": "s",
+            "baseline": f"release loop (no cache, prefix re-run): {mr:.3g} s",
+            "ratio": mr / mo,
+        }
+    )
+
+    clouds = [load_cloud(Source(f.name, f, "folder"), reach)[0] for f in many]
+    t0 = time.perf_counter()
+    pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=1)
+    one = len(clouds) / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=8)
+    eight = len(clouds) / (time.perf_counter() - t0)
+    rows.append(
+        {
+            "benchmark": "predict throughput, batch 8",
+            "metric": f"scenes/s (decode, {len(clouds)} scenes)",
+            "value": eight,
+            "unit": "scenes/s",
+            "baseline": f"batch 1: {one:.3g} scenes/s",
+            "ratio": eight / one,
+        }
+    )
+
+    # The mask's share: replay each decoded scene's steps through the model alone and the mask alone.
+    model_s = mask_s = 0.0
+    steps = 0
+    tok = auto.tokenizer
+    with torch.no_grad():
+        for cloud in clouds[:2]:
+            [p] = pred.predict([cloud], sampling=GREEDY, max_tokens=cap, batch_size=1)
+            v = pred.voxelize(cloud)
+            memory, mask = model.encode(voxel_batch([v]))
+            seq = torch.as_tensor(p.tokens, dtype=torch.long)[None]
+            batch = auto.start(1, len(p.tokens), backend="torch", origin=[tuple(v.origin)])
+            slots = torch.full_like(seq, tok.pad_slot)
+            slots[0, 0] = tok.start_slot
+            logits_rows = []
+            t0 = time.perf_counter()
+            for t in range(1, seq.shape[1]):
+                logits = torch.zeros(1, model.vocab_size)
+                logits_rows.append(logits)
+                batch.apply(logits)
+                batch.advance(seq[:, t])
+                slots[0, t] = batch.slots[0]
+            mask_s += time.perf_counter() - t0
+            step = model.step_function(memory, mask, use_cache=True)
+            cache = None
+            t0 = time.perf_counter()
+            for t in range(1, seq.shape[1]):
+                _, cache = step(seq[:, :t], slots[:, :t], cache)
+            model_s += time.perf_counter() - t0
+            steps += seq.shape[1] - 1
+    rows.append(
+        {
+            "benchmark": "mask share of a decode step, batch 1",
+            "metric": f"mask (apply + advance) / (mask + cached model step), {steps} steps",
+            "value": mask_s / (mask_s + model_s),
+            "unit": "fraction",
+            "baseline": f"mask {1e6 * mask_s / steps:.0f} us, model {1e3 * model_s / steps:.2f} ms a step",
+            "ratio": None,
+        }
+    )
+    return rows

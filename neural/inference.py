@@ -1,0 +1,167 @@
+"""Inference: point clouds (world coordinates) in, scenes (world coordinates) out.
+
+:class:`Predictor` loads a checkpoint with its language, turns each (N, 3) cloud into the model's
+input as training did (voxelized at 5 cm, shifted to the cloud's minimum corner), runs batched,
+grammar-constrained decoding, and shifts every scene back to world coordinates. Each entity
+comes with its log-probability (a confidence for ranking detections, e.g. for AP)::
+
+    from sslang.neural.inference import Predictor
+    from sslang.decoding import Sampling
+    from sslang.ase import load_scene_folder
+
+    predictor = Predictor.from_checkpoint("model.safetensors")
+    cloud = load_scene_folder("data/scene_000001").points.xyz   # (N, 3), confidence-filtered
+    [pred] = predictor.predict([cloud], sampling=Sampling(top_p=0.5), max_tokens=1024, seed=0)
+    print(pred.scene.write(), pred.entity_logprobs)
+
+>>> import tempfile, pathlib, numpy as np
+>>> from sslang import load_language
+>>> from sslang.neural.checkpoint import save_checkpoint
+>>> from sslang.neural.model import build_model
+>>> lang = load_language()
+>>> path = pathlib.Path(tempfile.mkdtemp()) / "m.safetensors"
+>>> _ = save_checkpoint(path, build_model("tiny", lang.tokenizer("native")), lang)
+>>> predictor = Predictor.from_checkpoint(path)
+>>> cloud = np.random.default_rng(0).uniform([10.0, 20.0, 0.0], [14.0, 23.0, 2.5], size=(500, 3))
+>>> [p] = predictor.predict([cloud], max_tokens=40)
+>>> len(p.scene) == len(p.entity_logprobs), p.origin.tolist() == cloud.min(axis=0).tolist()
+(True, True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sslang.automaton import build_automaton
+from sslang.decoding import GREEDY, Sampling
+from sslang.errors import SslangError
+from sslang.language import Language
+from sslang.scene import Scene
+from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
+
+from .checkpoint import load_checkpoint
+from .model import SceneScriptModel, VoxelBatch
+
+__all__ = ["Prediction", "Predictor", "voxel_batch"]
+
+
+@dataclass
+class Prediction:
+    """One decoded scene in world coordinates, with its per-entity and per-token log-probabilities."""
+
+    scene: Scene
+    entity_logprobs: np.ndarray  # one per entity of ``scene``
+    tokens: np.ndarray
+    token_logprobs: np.ndarray
+    origin: np.ndarray  # the world point the model's frame starts at (the cloud's minimum corner)
+    voxels: int
+    prefix_entities: int = 0  # the first entities of ``scene`` that came from the given prefix
+
+
+def voxel_batch(voxel_sets: Sequence[Voxels]) -> VoxelBatch:
+    """Voxels of several scenes (:func:`sslang.voxels.voxelize`) → the model's batched input.
+
+    >>> v = voxelize(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+    >>> voxel_batch([v, v]).coords.shape
+    torch.Size([4, 4])
+    """
+    coords = [
+        torch.cat([torch.full((len(v), 1), i, dtype=torch.int64), torch.from_numpy(v.coords.astype(np.int64))], 1)
+        for i, v in enumerate(voxel_sets)
+    ]
+    feats = [torch.from_numpy(v.features.astype(np.float32)) for v in voxel_sets]
+    return VoxelBatch(
+        torch.cat(coords) if coords else torch.zeros((0, 4), dtype=torch.int64),
+        torch.cat(feats) if feats else torch.zeros((0, 3)),
+        len(voxel_sets),
+    )
+
+
+class Predictor:
+    """A trained model with its language, ready to turn point clouds into scenes."""
+
+    def __init__(self, model: SceneScriptModel, language: Language, profile: str = "native", device: Any = None):
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.model = model.to(self.device).eval()
+        self.language = language
+        self.profile = profile
+        self.automaton = build_automaton(language, profile)
+        self.info: dict[str, Any] = {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *, language: Language | None = None, device: Any = None) -> Predictor:
+        """Load ``path`` (see :func:`~sslang.neural.checkpoint.load_checkpoint`): into its own
+        language by default, or into ``language`` (remapped by meaning)."""
+        ck = load_checkpoint(path, language)
+        p = cls(ck.model, ck.language, ck.profile, device)
+        p.info = ck.info
+        return p
+
+    def voxelize(self, points: np.ndarray) -> Voxels:
+        """A world-coordinate (N, 3) cloud → 5 cm voxels shifted to its minimum corner."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise SslangError(f"a point cloud is an (N, 3) array, got shape {pts.shape}")
+        if len(pts) == 0:
+            raise SslangError("an empty point cloud")
+        if not np.isfinite(pts).all():
+            raise SslangError("the point cloud holds inf or nan")
+        return voxelize(pts, VOXEL_SIZE)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        points_list: Sequence[np.ndarray],
+        *,
+        sampling: Sampling = GREEDY,
+        max_tokens: int | None = None,
+        seed: int = 0,
+        batch_size: int = 8,
+        prefix: Scene | Sequence[Scene | None] | None = None,
+        beam: int = 1,
+    ) -> list[Prediction]:
+        """Decode one scene per cloud, ``batch_size`` clouds at a time; scenes in world coordinates.
+
+        ``max_tokens`` caps each sequence (default: the model's length); ``seed`` makes sampling
+        reproducible (greedy ignores it). ``prefix`` (a Scene in world coordinates, say the known
+        walls; one for every cloud or one per cloud, None for none) is completed: its entities come
+        first in the result (``prefix_entities`` of them). ``beam`` > 1 is beam search (greedy only).
+        """
+        prefixes: list[Scene | None] | None = None
+        if prefix is not None:
+            prefixes = [prefix] * len(points_list) if isinstance(prefix, Scene) else list(prefix)
+            if len(prefixes) != len(points_list):
+                raise SslangError(f"{len(prefixes)} prefixes for {len(points_list)} point clouds")
+        out: list[Prediction] = []
+        for a in range(0, len(points_list), batch_size):
+            voxels = [self.voxelize(p) for p in points_list[a : a + batch_size]]
+            batch = voxel_batch(voxels).to(self.device)
+            dec = self.model.generate(
+                batch,
+                self.automaton,
+                sampling=sampling,
+                max_length=max_tokens,
+                seed=seed + a,
+                origins=[v.origin for v in voxels],
+                prefix=None if prefixes is None else prefixes[a : a + batch_size],
+                beam=beam,
+            )
+            for i, v in enumerate(voxels):
+                out.append(
+                    Prediction(
+                        dec.scenes[i],
+                        dec.entity_logprobs[i],
+                        dec.tokens[i],
+                        dec.token_logprobs[i],
+                        v.origin.copy(),
+                        len(v),
+                        dec.prefix_entities[i],
+                    )
+                )
+        return out

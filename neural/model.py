@@ -1,0 +1,276 @@
+"""The SceneScript model: a sparse voxel encoder and a transformer decoder, in one readable file.
+
+``SceneScriptModel(config, vocab_size, n_slots)``; :func:`build_model` takes the vocabulary and the
+slot table from a tokenizer (a :class:`~sslang.language.Language` and a profile). The config is a
+frozen dataclass with named presets (:data:`PRESETS`): ``tiny`` for tests, ``small`` for the shipped
+CPU model, ``paper`` for the published size (d=512, 8 layers, 8 heads, ≈20M-parameter encoder).
+
+:meth:`SceneScriptModel.step_function` gives the ``step`` that :func:`sslang.decoding.decode` calls,
+so every generated sequence is grammar-constrained; :meth:`SceneScriptModel.generate` does both.
+
+>>> import torch
+>>> from sslang import load_language
+>>> lang = load_language()
+>>> model = build_model(PRESETS["tiny"], lang.tokenizer("native")).eval()
+>>> voxels = VoxelBatch(torch.tensor([[0, 0, 0, 0], [0, 4, 0, 0]]), torch.zeros(2, 3), 1)
+>>> out = model.generate(voxels, lang, max_length=30)
+>>> len(out.scenes), int(out.tokens[0][-1]) == lang.tokenizer("native").stop
+(1, True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sslang.automaton import Automaton, Prefix, build_automaton
+from sslang.decoding import GREEDY, Decoded, Sampling, decode
+
+from .decoder import Decoder, KVCache
+from .encoder import VoxelEncoder
+
+if TYPE_CHECKING:
+    from sslang.language import Language
+    from sslang.tokenizer import Tokenizer
+
+__all__ = ["PRESETS", "ModelConfig", "SceneScriptModel", "VoxelBatch", "build_model", "config_from_dict"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of the network. Vocabulary and slots come from the language, not from here."""
+
+    d_model: int = 128
+    n_layers: int = 3
+    n_heads: int = 4
+    d_ff: int = 512
+    max_length: int = 2048
+    dropout: float = 0.0
+    enc_channels: tuple[int, ...] = (8, 16, 32, 64, 96)
+    stem_kernel: int = 3
+    enc_blocks: int = 1
+    stem_blocks: int = 0
+    groups: int = 8
+    fourier_bands: int = 10
+    extent_m: float = 25.6
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} must be a multiple of n_heads {self.n_heads}")
+        if any(c % self.groups for c in self.enc_channels) or (2 * self.enc_channels[-1]) % self.groups:
+            raise ValueError(f"encoder widths {self.enc_channels} must be multiples of groups {self.groups}")
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["enc_channels"] = list(self.enc_channels)
+        return d
+
+
+def config_from_dict(d: dict[str, Any]) -> ModelConfig:
+    """The inverse of :meth:`ModelConfig.as_dict`; unknown keys are an error naming them.
+
+    >>> config_from_dict(PRESETS["tiny"].as_dict()) == PRESETS["tiny"]
+    True
+    """
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    extra = sorted(set(d) - known)
+    if extra:
+        raise ValueError(f"unknown model config keys: {', '.join(extra)} (known: {', '.join(sorted(known))})")
+    d = dict(d)
+    if "enc_channels" in d:
+        d["enc_channels"] = tuple(int(c) for c in d["enc_channels"])
+    return ModelConfig(**d)
+
+
+#: Named sizes. ``small`` is sized for training on a 2-core CPU in about an hour (≈2.5M parameters):
+#: on that machine the number of optimizer steps, not the width, limits what a model learns.
+PRESETS: dict[str, ModelConfig] = {
+    "tiny": ModelConfig(
+        d_model=32,
+        n_layers=2,
+        n_heads=2,
+        d_ff=64,
+        max_length=512,
+        enc_channels=(8, 16),
+        stem_kernel=3,
+        enc_blocks=1,
+        stem_blocks=0,
+        groups=4,
+        fourier_bands=4,
+    ),
+    "small": ModelConfig(),
+    "paper": ModelConfig(
+        d_model=512,
+        n_layers=8,
+        n_heads=8,
+        d_ff=2048,
+        max_length=2048,
+        enc_channels=(32, 64, 128, 256, 320),
+        stem_kernel=7,
+        enc_blocks=2,
+        stem_blocks=1,
+        groups=8,
+    ),
+}
+
+
+@dataclass
+class VoxelBatch:
+    """Voxels of ``batch_size`` scenes: [N, 4] int64 (scene, x, y, z) and [N, 3] mean-xyz features."""
+
+    coords: torch.Tensor
+    features: torch.Tensor
+    batch_size: int
+
+    def to(self, device: Any) -> VoxelBatch:
+        return VoxelBatch(self.coords.to(device), self.features.to(device), self.batch_size)
+
+
+class SceneScriptModel(nn.Module):
+    """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding."""
+
+    def __init__(self, config: ModelConfig, vocab_size: int, n_slots: int):
+        super().__init__()
+        self.config = config
+        self.vocab_size = vocab_size
+        self.n_slots = n_slots
+        c = config
+        self.encoder = VoxelEncoder(
+            c.enc_channels,
+            c.d_model,
+            stem_kernel=c.stem_kernel,
+            blocks=c.enc_blocks,
+            stem_blocks=c.stem_blocks,
+            groups=c.groups,
+            fourier_bands=c.fourier_bands,
+            extent_m=c.extent_m,
+        )
+        self.decoder = Decoder(vocab_size, n_slots, c.d_model, c.n_layers, c.n_heads, c.max_length, c.d_ff, c.dropout)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters of the encoder, the decoder, and in all."""
+        enc = sum(p.numel() for p in self.encoder.parameters())
+        dec = sum(p.numel() for p in self.decoder.parameters())
+        return {"encoder": enc, "decoder": dec, "total": enc + dec}
+
+    def encode(self, voxels: VoxelBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Voxels → (memory [B, M, d], mask [B, M])."""
+        return self.encoder(voxels.coords, voxels.features, voxels.batch_size)
+
+    def forward(self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[B, T] input tokens and slots → [B, T, V] next-token logits."""
+        memory, mask = self.encode(voxels)
+        return self.decoder(tokens, slots, memory, mask)
+
+    def loss(
+        self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor, lengths: torch.Tensor
+    ) -> torch.Tensor:
+        """Mean cross-entropy of every next token of the padded [B, T] targets (``lengths`` [B] real tokens)."""
+        logits = self(voxels, tokens[:, :-1], slots[:, :-1])
+        target = tokens[:, 1:]
+        valid = torch.arange(target.shape[1], device=target.device)[None, :] < (lengths[:, None] - 1)
+        return F.cross_entropy(logits[valid].float(), target[valid])
+
+    def step_function(self, memory: torch.Tensor, mask: torch.Tensor, *, use_cache: bool = True):
+        """The ``step(tokens, slots, cache) -> (logits, cache)`` of :func:`sslang.decoding.decode` for
+        these scenes. With ``use_cache`` only new positions run (a :class:`KVCache`); without, the
+        whole prefix is recomputed every call (the release's way; for tests and benchmarks).
+
+        ``memory`` holds one row per scene or one per sequence: with ``k`` times more sequences than
+        scenes (beam search: scene ``i``'s beams are rows ``i * k`` to ``i * k + k - 1``), each scene's
+        memory is repeated for its ``k`` rows. The cache reorders itself for beam search
+        (:meth:`KVCache.reorder`), so no ``reorder_cache`` is needed.
+        """
+        decoder = self.decoder
+
+        def rows_for(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+            if n == memory.shape[0]:
+                return memory, mask, None
+            if n % memory.shape[0]:
+                raise ValueError(f"{n} sequences for {memory.shape[0]} scenes: not a whole number per scene")
+            k = n // memory.shape[0]
+            scene = torch.arange(memory.shape[0], device=memory.device).repeat_interleave(k)
+            return memory[scene], mask[scene], scene
+
+        def cached(tokens: torch.Tensor, slots: torch.Tensor, cache: KVCache | None):
+            if cache is None:
+                mem, msk, scene = rows_for(tokens.shape[0])
+                cache = decoder.new_cache(mem, msk, memory_rows=scene)
+            logits = decoder.step(tokens[:, cache.length :], slots[:, cache.length :], cache)
+            return logits[:, -1], cache
+
+        def recompute(tokens: torch.Tensor, slots: torch.Tensor, cache: object):
+            mem, msk, _ = rows_for(tokens.shape[0])
+            return decoder(tokens, slots, mem, msk)[:, -1], cache
+
+        return cached if use_cache else recompute
+
+    @torch.no_grad()
+    def generate(
+        self,
+        voxels: VoxelBatch,
+        language_or_automaton: Language | Automaton,
+        *,
+        profile: str = "native",
+        sampling: Sampling = GREEDY,
+        max_length: int | Sequence[int] | None = None,
+        seed: int = 0,
+        origins: Sequence[Sequence[float]] | None = None,
+        prefix: Prefix | Sequence[Prefix | None] | None = None,
+        beam: int = 1,
+        use_cache: bool = True,
+    ) -> Decoded:
+        """Constrained decoding of one scene per voxel set (:func:`sslang.decoding.decode`).
+
+        ``origins`` (one (x, y, z) per scene: the shift of its voxels) go to ``decode``'s ``origin``:
+        the mask then allows only coordinates that land inside the declared ranges once shifted back,
+        and the scenes come back shifted by them (without: in the voxels' shifted frame).
+        ``prefix`` (a Scene such as the known walls, in the same frame as the scenes, or tokens; one
+        for all or one per scene) is completed rather than decoded from nothing; ``beam`` > 1 is
+        beam search (greedy only), with the KV cache reordered between steps.
+        """
+        auto = (
+            language_or_automaton
+            if isinstance(language_or_automaton, Automaton)
+            else build_automaton(language_or_automaton, profile)
+        )
+        cap = self.config.max_length if max_length is None else max_length
+        if isinstance(cap, int):
+            cap = min(cap, self.config.max_length, auto.max_length)
+        memory, mask = self.encode(voxels)
+        step = self.step_function(memory, mask, use_cache=use_cache)
+        return decode(
+            step,
+            auto,
+            voxels.batch_size,
+            max_length=cap,
+            sampling=sampling,
+            seed=seed,
+            device=voxels.coords.device,
+            origin=None if origins is None else [tuple(float(x) for x in o) for o in origins],
+            prefix=prefix,
+            beam=beam,
+        )
+
+
+def build_model(config: ModelConfig | str, tokenizer: Tokenizer) -> SceneScriptModel:
+    """A fresh model for a tokenizer's vocabulary and slots (``config``: a ModelConfig or a preset name).
+
+    >>> from sslang import load_language
+    >>> m = build_model("tiny", load_language().tokenizer("native"))
+    >>> m.vocab_size == load_language().tokenizer("native").vocab_size
+    True
+    """
+    if isinstance(config, str):
+        if config not in PRESETS:
+            raise ValueError(f"unknown model preset '{config}' (presets: {', '.join(PRESETS)})")
+        config = PRESETS[config]
+    if config.max_length > tokenizer.max_length:
+        config = dataclasses.replace(config, max_length=tokenizer.max_length)
+    return SceneScriptModel(config, tokenizer.vocab_size, tokenizer.n_slots)

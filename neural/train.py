@@ -1,0 +1,695 @@
+"""Training: AdamW, warm-up + cosine decay, clipping, periodic validation, atomic checkpoints, resume,
+and DistributedDataParallel under torchrun.
+
+A run is described by a :class:`Recipe`: a TOML or JSON file (``sslang train --config recipe.toml``)
+and/or flags (flags win). ``RUN/`` (``--out``) receives:
+
+- ``metrics.jsonl``: one JSON object per log line (step, loss, lr, tokens/s) and per validation
+  (loss, wall/door/window F1 at 5/10/20 cm, average F1);
+- ``curves.png``: the loss and F1 curves;
+- ``model.safetensors``: the latest weights with their language (see :mod:`.checkpoint`);
+- ``state.safetensors``: the same plus the optimizer state and the data position, for ``--resume``.
+
+A run killed and resumed on CPU in one process gives the same weights as one never interrupted,
+bit for bit: data order and augmentation are functions of (seed, epoch, index), the schedule is a
+function of the step, and the optimizer state is saved exactly.
+
+Distributed: ``torchrun --nproc_per_node=N -m sslang.neural.train --data ... --out RUN`` (gloo on
+CPU, nccl on CUDA). Every rank takes its share of each global batch; the loss is normalised by the
+global token count, so N processes match one process with the same global batch. Only rank 0 logs,
+validates and saves.
+
+>>> r = recipe_from(overrides={"data": ["d"], "out": "run", "steps": 10})
+>>> r.steps, r.model, lr_at(r, 0) < lr_at(r, 5)
+(10, 'small', True)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sslang.errors import SslangError
+from sslang.language import Language, load_language
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .data import Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
+from .model import PRESETS, SceneScriptModel, build_model, config_from_dict
+
+__all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
+
+STATE_FILE = "state.safetensors"
+MODEL_FILE = "model.safetensors"
+METRICS_FILE = "metrics.jsonl"
+CURVES_FILE = "curves.png"
+RUN_FILES = (STATE_FILE, MODEL_FILE, METRICS_FILE, CURVES_FILE, "tensorboard")
+
+
+@dataclass
+class Recipe:
+    """Everything a training run depends on (the file form of ``sslang train``'s flags)."""
+
+    data: list[str] = field(default_factory=list, metadata={"help": "Training data: dataset or scene folders."})
+    out: str = field(default="", metadata={"help": "Run folder (RUN/)."})
+    val: list[str] = field(
+        default_factory=list, metadata={"help": "Held-out folders (default: hold out val_fraction of --data)."}
+    )
+    ext: list[str] = field(default_factory=list, metadata={"help": "Extensions of the language."})
+    profile: str = field(default="native", metadata={"help": "Tokenizer profile: native or ase."})
+    model: str = field(default="small", metadata={"help": f"Model preset ({', '.join(PRESETS)})."})
+    model_overrides: dict[str, Any] = field(default_factory=dict, metadata={"help": "ModelConfig fields to change."})
+    init: str = field(
+        default="", metadata={"help": "Start from this checkpoint (fine-tune; its model config; remapped by meaning)."}
+    )
+    steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
+    batch_size: int = field(default=8, metadata={"help": "Global batch size (scenes)."})
+    lr: float = field(default=2e-3, metadata={"help": "Peak learning rate."})
+    min_lr_ratio: float = field(default=0.05, metadata={"help": "Final LR as a fraction of the peak."})
+    warmup: int = field(default=100, metadata={"help": "Warm-up steps."})
+    weight_decay: float = field(default=0.01, metadata={"help": "AdamW weight decay."})
+    clip: float = field(default=1.0, metadata={"help": "Gradient norm clip (0: off)."})
+    seed: int = field(default=0, metadata={"help": "Seed (initialisation, data order, augmentation)."})
+    augment: str = field(default="auto", metadata={"help": "Yaw augmentation: auto, any, quarter, none."})
+    translate: float = field(default=0.5, metadata={"help": "Augmentation: max xy shift (m)."})
+    max_tokens: int = field(default=0, metadata={"help": "Leave out scenes longer than this (0: the profile's cap)."})
+    val_fraction: float = field(default=0.05, metadata={"help": "Held-out fraction when no --val."})
+    val_every: int = field(default=250, metadata={"help": "Validate every N steps (and at the end)."})
+    val_scenes: int = field(default=16, metadata={"help": "Scenes decoded and scored at each validation."})
+    ckpt_every: int = field(default=100, metadata={"help": "Checkpoint every N steps (and at the end)."})
+    log_every: int = field(default=10, metadata={"help": "Write a metrics line every N steps."})
+    tensorboard: bool = field(default=False, metadata={"help": "Also write TensorBoard event files."})
+    cache_dir: str = field(
+        default="", metadata={"help": "Voxel/token cache (default $SSLANG_CACHE or ~/.cache/sslang)."}
+    )
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+#: (flag, recipe field, python type, repeatable): the flags of ``sslang train`` and of
+#: ``python -m sslang.neural.train``, generated from :class:`Recipe`.
+RECIPE_OPTIONS: list[tuple[str, str, type, bool, str]] = [
+    (
+        "--" + f.name.replace("_", "-"),
+        f.name,
+        {"int": int, "float": float, "str": str, "bool": bool}.get(str(f.type), str),
+        str(f.type).startswith("list"),
+        f.metadata.get("help", ""),
+    )
+    for f in dataclasses.fields(Recipe)
+    if f.name != "model_overrides"
+]
+
+
+def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Recipe:
+    """A Recipe from a TOML/JSON file (or a preset name given as ``path``) and flag overrides.
+
+    Unknown keys are an SslangError naming them. A ``[model]`` table in the file (or a dict
+    ``model``) sets ModelConfig fields on top of its ``preset`` key.
+    """
+    data: dict[str, Any] = {}
+    if path:
+        p = Path(path)
+        if str(path) in PRESETS and not p.exists():
+            data["model"] = str(path)
+        elif not p.is_file():
+            raise SslangError(f"--config {path}: neither a model preset ({', '.join(PRESETS)}) nor a recipe file")
+        else:
+            text = p.read_text(encoding="utf-8")
+            try:
+                if p.suffix == ".json":
+                    data = json.loads(text)
+                else:
+                    import tomllib
+
+                    data = tomllib.loads(text)
+            except ValueError as e:
+                raise SslangError(f"{p}: not a valid recipe ({e})") from None
+            if isinstance(data.get("model"), dict):
+                m = dict(data["model"])
+                data["model"] = m.pop("preset", "small")
+                data["model_overrides"] = {**m, **data.get("model_overrides", {})}
+    for k, v in (overrides or {}).items():
+        if v is None or v == () or v == []:
+            continue
+        data[k] = list(v) if isinstance(v, tuple) else v
+    known = {f.name for f in dataclasses.fields(Recipe)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise SslangError(f"unknown recipe keys: {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+    r = Recipe(**data)
+    if r.model not in PRESETS:
+        raise SslangError(f"unknown model preset '{r.model}' (presets: {', '.join(PRESETS)})")
+    try:
+        config_from_dict({**PRESETS[r.model].as_dict(), **r.model_overrides})
+    except (ValueError, TypeError) as e:
+        raise SslangError(f"model config: {e}") from None
+    if r.augment not in ("auto", "any", "quarter", "none"):
+        raise SslangError(f"augment must be auto, any, quarter or none (got {r.augment!r})")
+    for name in ("steps", "batch_size"):
+        if getattr(r, name) < 1:
+            raise SslangError(f"{name} must be >= 1")
+    return r
+
+
+def lr_at(r: Recipe, step: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based): linear warm-up, then cosine to the floor."""
+    if step < r.warmup:
+        return r.lr * (step + 1) / r.warmup
+    span = max(1, r.steps - r.warmup)
+    t = min(1.0, (step - r.warmup) / span)
+    floor = r.lr * r.min_lr_ratio
+    return floor + (r.lr - floor) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+# -- distributed ---------------------------------------------------------------------------
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_dist() -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist(device=torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu"))
+    import torch.distributed as dist
+
+    cuda = torch.cuda.is_available()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if cuda else "gloo")
+    rank = dist.get_rank()
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    return _Dist(rank, dist.get_world_size(), device)
+
+
+def _all_sum(x: torch.Tensor, d: _Dist) -> torch.Tensor:
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.all_reduce(x)
+    return x
+
+
+# -- the run folder ----------------------------------------------------------------------
+
+
+def _prepare_run(out: Path, resume: bool, force: bool) -> None:
+    if not out.exists():
+        out.mkdir(parents=True)
+        return
+    if not out.is_dir():
+        raise SslangError(f"{out}: exists and is not a folder")
+    entries = list(out.iterdir())
+    if resume:
+        if not (out / STATE_FILE).is_file():
+            raise SslangError(f"{out}: nothing to resume (no {STATE_FILE})")
+        return
+    if entries and not force:
+        raise SslangError(f"{out}: not empty; use --resume to continue its run, or --force to start over")
+    if force:
+        for name in RUN_FILES:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+
+
+def _data_hashes(roots: Sequence[str], folders: Sequence[Path]) -> dict[str, Any]:
+    out: dict[str, Any] = {"roots": {}}
+    for r in roots:
+        m = Path(r) / "manifest.json"
+        if m.is_file():
+            out["roots"][str(r)] = "sha256:" + hashlib.sha256(m.read_bytes()).hexdigest()
+    names = "\n".join(sorted(str(f) for f in folders))
+    out["scenes"] = len(folders)
+    out["scene_list_sha256"] = hashlib.sha256(names.encode()).hexdigest()
+    return out
+
+
+def _split_val(folders: list[Path], fraction: float) -> tuple[list[Path], list[Path]]:
+    """Hold out scenes by a hash of their name (stable when the dataset grows)."""
+    if fraction <= 0 or len(folders) < 2:
+        return folders, []
+
+    def h(p: Path) -> float:
+        return int(hashlib.sha256(p.name.encode()).hexdigest()[:8], 16) / 2**32
+
+    val = [f for f in folders if h(f) < fraction]
+    if not val:
+        val = [min(folders, key=h)]
+    train = [f for f in folders if f not in set(val)]
+    return train, val
+
+
+# -- optimizer state <-> tensors (safetensors: no pickle) ------------------------------------
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter]) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, p in enumerate(params):
+        st = opt.state.get(p)
+        if not st:
+            continue
+        for k, v in st.items():
+            out[f"optim.{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    return out
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: Mapping[str, torch.Tensor]):
+    for key, v in tensors.items():
+        if not key.startswith("optim."):
+            continue
+        _, i, name = key.split(".", 2)
+        opt.state[params[int(i)]][name] = v.clone()
+
+
+# -- validation ------------------------------------------------------------------------------
+
+F1_THRESHOLDS_CM = (5, 10, 20)
+
+
+@torch.no_grad()
+def validate(
+    model: SceneScriptModel, dataset: SceneDataset, recipe: Recipe, device: torch.device, language: Language
+) -> dict[str, Any]:
+    """Validation loss over ``dataset``, and constrained greedy decoding of its first ``val_scenes``
+    scenes scored with :mod:`sslang.metrics` (F1 at 5/10/20 cm per layout class, average F1)."""
+    from sslang.automaton import build_automaton
+    from sslang.metrics import evaluate, evaluate_scene
+
+    model.eval()
+    tok = dataset.tokenizer
+    total, count = 0.0, 0
+    bs = max(1, recipe.batch_size)
+    for a in range(0, len(dataset), bs):
+        b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
+        n = int((b.lengths - 1).sum())
+        total += float(model.loss(b.voxels, b.tokens, b.slots, b.lengths)) * n
+        count += n
+    out: dict[str, Any] = {"val_loss": total / max(count, 1)}
+    k = min(recipe.val_scenes, len(dataset))
+    if k:
+        auto = build_automaton(language, dataset.profile)
+        results = []
+        cap = int(min(model.config.max_length, auto.max_length, 1.5 * dataset.lengths()[:k].max() + 32))
+        for a in range(0, k, bs):
+            items = [dataset[i] for i in range(a, min(k, a + bs))]
+            b = collate(items, tok.pad, tok.pad_slot).to(device)
+            dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins)
+            for it, pred in zip(items, dec.scenes, strict=True):
+                gt = tok.detokenize(it["tokens"].numpy(), it["origin"])
+                results.append(evaluate_scene(pred, gt, it["name"], pred_confidences=[None] * len(pred)))
+        summary = evaluate(results).summary()["layout"]
+        f1: dict[str, dict[str, float]] = {}
+        for cls in ("wall", "door", "window"):
+            c = summary["classes"].get(cls)
+            if c is None:
+                continue
+            per_scene = [r.layout[cls] for r in results if cls in r.layout]
+            f1[cls] = {f"{t}cm": float(np.mean([m.f1(t / 100) for m in per_scene])) for t in F1_THRESHOLDS_CM}
+            f1[cls]["avg"] = c["avg_f1"]
+        out["f1"] = f1
+        means = [v["avg"] for v in f1.values()]
+        out["avg_f1"] = float(np.mean(means)) if means else None
+        out["decoded"] = k
+    model.train()
+    return out
+
+
+def plot_curves(run: Path) -> Path | None:
+    """``RUN/curves.png`` from ``metrics.jsonl``: training and validation loss, and F1 at 10 cm."""
+    rows = _read_metrics(run / METRICS_FILE)
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
+    if tr:
+        ax1.plot(*zip(*tr, strict=True), label="train")
+    if va:
+        ax1.plot(*zip(*va, strict=True), "o-", label="validation")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("step")
+    ax1.set_ylabel("cross-entropy")
+    ax1.legend()
+    for cls in ("wall", "door", "window"):
+        pts = [(r["step"], r["f1"][cls]["10cm"]) for r in rows if cls in (r.get("f1") or {})]
+        if pts:
+            ax2.plot(*zip(*pts, strict=True), "o-", label=f"{cls} F1@10cm")
+    avg = [(r["step"], r["avg_f1"]) for r in rows if r.get("avg_f1") is not None]
+    if avg:
+        ax2.plot(*zip(*avg, strict=True), "k--", label="average F1")
+    ax2.set_ylim(0, 1)
+    ax2.set_xlabel("step")
+    if ax2.get_lines():
+        ax2.legend()
+    fig.tight_layout()
+    path = run / CURVES_FILE
+    tmp = run / f".{CURVES_FILE}.tmp{os.getpid()}.png"
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def _read_metrics(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                continue
+    return rows
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    rows = [r for r in _read_metrics(path) if int(r.get("step", 0)) <= step]
+    from sslang.ase import write_atomic
+
+    write_atomic(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+
+
+# -- the loop ----------------------------------------------------------------------------------
+
+
+def _build(recipe: Recipe, language: Language, d: _Dist) -> tuple[SceneScriptModel, dict[str, Any]]:
+    torch.manual_seed(recipe.seed)
+    info: dict[str, Any] = {}
+    if recipe.init:
+        ck = load_checkpoint(recipe.init, language, profile=recipe.profile)
+        model = ck.model
+        info = {"init": str(recipe.init), "init_step": ck.info.get("step"), "remapped": ck.remapped}
+    else:
+        config = config_from_dict({**PRESETS[recipe.model].as_dict(), **recipe.model_overrides})
+        model = build_model(config, language.tokenizer(recipe.profile))
+    return model.to(d.device), info
+
+
+def train(
+    recipe: Recipe,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) the training that ``recipe`` describes; returns the last figures.
+
+    ``stop_after`` ends the process's work after that many steps in all, without a final checkpoint,
+    as a kill would (tests of ``resume`` use it).
+    """
+    d = _init_dist()
+    if not recipe.out:
+        raise SslangError("no run folder (--out RUN)")
+    if not recipe.data:
+        raise SslangError("no training data (--data DIR)")
+    out = Path(recipe.out)
+    if d.main:
+        _prepare_run(out, resume, force)
+    _barrier(d)
+    language = load_language(recipe.ext)
+    tok = language.tokenizer(recipe.profile)
+    folders = find_scene_folders(recipe.data)
+    if recipe.val:
+        train_folders, val_folders = folders, find_scene_folders(recipe.val)
+    else:
+        train_folders, val_folders = _split_val(folders, recipe.val_fraction)
+    if recipe.augment == "auto":
+        aug = Augmentation.for_language(language, recipe.translate)
+    else:
+        aug = Augmentation(recipe.augment, recipe.translate)
+    cache = recipe.cache_dir or None
+    model, init_info = _build(recipe, language, d)
+    max_tokens = min(recipe.max_tokens or model.config.max_length, model.config.max_length)
+    train_set = SceneDataset(
+        train_folders,
+        language,
+        recipe.profile,
+        augmentation=aug,
+        seed=recipe.seed,
+        max_tokens=max_tokens,
+        cache_dir=cache,
+        progress=progress and d.main,
+    )
+    val_set = SceneDataset(val_folders, language, recipe.profile, max_tokens=max_tokens, cache_dir=cache)
+    if d.main:
+        for name, why in train_set.skipped + val_set.skipped:
+            print(f"warning: {name}: left out: {why}", file=sys.stderr)
+    if len(train_set) == 0:
+        raise SslangError("no usable training scenes (see the warnings above)")
+    if recipe.batch_size % d.world:
+        raise SslangError(f"batch_size {recipe.batch_size} is not a multiple of the {d.world} processes")
+
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embedding" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embedding" not in n)]
+    params = decay + no_decay
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": recipe.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=recipe.lr,
+        betas=(0.9, 0.95),
+    )
+    step, epoch, position = 0, 0, 0
+    history: dict[str, Any] = {}
+    if resume:
+        ck = load_checkpoint(out / STATE_FILE, language, profile=recipe.profile)
+        model.load_state_dict(ck.model.state_dict())
+        _load_optimizer(opt, params, ck.extra_tensors)
+        step, epoch, position = (int(ck.info["step"]), int(ck.info["epoch"]), int(ck.info["position"]))
+        history = ck.info.get("validation", {})
+        if d.main:
+            _truncate_metrics(out / METRICS_FILE, step)
+    net: torch.nn.Module = model
+    if d.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
+    lengths = train_set.lengths()
+    voxel_counts = train_set.voxel_counts()
+    data_info = _data_hashes(recipe.data, train_folders)
+    writer = _tensorboard(out, recipe, d)
+    bar = None
+    if progress and d.main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=recipe.steps, initial=step, unit="step", desc="train", dynamic_ncols=True)
+
+    def checkpoint() -> None:
+        if d.world > 1:
+            _check_replicas(model, d)
+        if not d.main:
+            return
+        common = {
+            "step": step,
+            "train_args": recipe.as_dict(),
+            "data": data_info,
+            "validation": history,
+        }
+        # The state first: a kill between the two writes leaves a resumable run.
+        extra = {"epoch": epoch, "position": position, "init": init_info}
+        state = _optimizer_tensors(opt, params)
+        save_checkpoint(out / STATE_FILE, model, language, recipe.profile, extra_tensors=state, extra=extra, **common)
+        save_checkpoint(out / MODEL_FILE, model, language, recipe.profile, extra={"init": init_info}, **common)
+
+    model.train()
+    t0 = time.perf_counter()
+    window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "n": 0}
+    batches = bucket_batches(lengths, recipe.batch_size, seed=recipe.seed, epoch=epoch, voxels=voxel_counts)
+    result: dict[str, Any] = {}
+    while step < recipe.steps:
+        if stop_after is not None and step >= stop_after:
+            break
+        if position >= len(batches):
+            epoch, position = epoch + 1, 0
+            batches = bucket_batches(lengths, recipe.batch_size, seed=recipe.seed, epoch=epoch, voxels=voxel_counts)
+        global_batch = batches[position]
+        position += 1
+        train_set.set_epoch(epoch)
+        mine = global_batch[d.rank :: d.world]
+        clock = time.perf_counter()
+        batch = collate([train_set[i] for i in mine], tok.pad, tok.pad_slot).to(d.device)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(recipe, step)
+        loss_sum, n_local = _loss_sum(net, batch)
+        n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
+        (loss_sum * (d.world / n_global)).backward()
+        if recipe.clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        step += 1
+        mean_loss = _all_sum(loss_sum.detach().reshape(1), d).item() / n_global
+        window["tokens"] += int(n_global)
+        window["scenes"] += len(global_batch)
+        window["time"] += time.perf_counter() - clock
+        window["loss"] += mean_loss
+        window["n"] += 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{mean_loss:.3f}", tok_s=f"{window['tokens'] / max(window['time'], 1e-9):.0f}")
+        if d.main and (step % recipe.log_every == 0 or step == recipe.steps):
+            row = {
+                "step": step,
+                "epoch": epoch,
+                "loss": window["loss"] / window["n"],
+                "lr": lr_at(recipe, step - 1),
+                "tokens_per_s": window["tokens"] / max(window["time"], 1e-9),
+                "scenes_per_s": window["scenes"] / max(window["time"], 1e-9),
+                "elapsed_s": time.perf_counter() - t0,
+            }
+            _append(out / METRICS_FILE, row)
+            if writer is not None:
+                writer.add_scalar("train/loss", row["loss"], step)
+                writer.add_scalar("train/lr", row["lr"], step)
+            result.update(row)
+            window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "n": 0}
+        if d.main and len(val_set) and (step % recipe.val_every == 0 or step == recipe.steps):
+            v = validate(model, val_set, recipe, d.device, language)
+            v["step"] = step
+            history = v
+            _append(out / METRICS_FILE, v)
+            if writer is not None:
+                writer.add_scalar("val/loss", v["val_loss"], step)
+                if v.get("avg_f1") is not None:
+                    writer.add_scalar("val/avg_f1", v["avg_f1"], step)
+            plot_curves(out)
+            result.update(v)
+            if bar is not None:
+                bar.write(f"step {step}: val loss {v['val_loss']:.4f}, average F1 {v.get('avg_f1')}")
+        if step % recipe.ckpt_every == 0 or step == recipe.steps:
+            checkpoint()
+        _barrier(d)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    if d.main and (out / METRICS_FILE).exists():
+        plot_curves(out)
+    result["step"] = step
+    return result
+
+
+def _loss_sum(net: torch.nn.Module, b: Batch) -> tuple[torch.Tensor, int]:
+    import torch.nn.functional as F
+
+    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
+    target = b.tokens[:, 1:]
+    valid = torch.arange(target.shape[1], device=target.device)[None, :] < (b.lengths[:, None] - 1)
+    loss = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
+    return loss, int(valid.sum())
+
+
+def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:
+    """All ranks must hold the same weights (DDP keeps them so); a drift is an error, not a silent fork."""
+    import torch.distributed as dist
+
+    with torch.no_grad():
+        flat = torch.cat([p.detach().reshape(-1).double().cpu() for p in model.parameters()])
+        weights = torch.arange(1, len(flat) + 1, dtype=torch.float64).remainder_(7919) + 1
+        mine = torch.stack([flat.sum(), (flat * weights).sum(), (flat * flat).sum()]).to(d.device)
+    every = [torch.zeros_like(mine) for _ in range(d.world)]
+    dist.all_gather(every, mine)
+    if any(not torch.equal(every[0], x) for x in every[1:]):
+        raise SslangError("the DDP replicas' weights differ; stopping (check the ranks' torch versions and devices)")
+
+
+def _append(path: Path, row: Mapping[str, Any]) -> None:
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(row, sort_keys=True) + "\n")
+
+
+def _barrier(d: _Dist) -> None:
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def _tensorboard(out: Path, recipe: Recipe, d: _Dist):
+    if not (recipe.tensorboard and d.main):
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        print("warning: --tensorboard: tensorboard is not installed (pip install tensorboard)", file=sys.stderr)
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+# -- python -m sslang.neural.train (what torchrun runs) ------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sslang.neural.train",
+        description="Train a SceneScript model (the same flags as `sslang train`).",
+        epilog="On a cluster: torchrun --nnodes=2 --nproc_per_node=8 --rdzv-backend=c10d "
+        "--rdzv-endpoint=HOST:29500 -m sslang.neural.train --data DIR --out RUN",
+    )
+    p.add_argument("--config", help="Model preset or recipe file (TOML/JSON).")
+    p.add_argument("--resume", action="store_true", help="Continue the run in --out.")
+    p.add_argument("--force", action="store_true", help="Start over in a non-empty --out.")
+    p.add_argument("--quiet", "-q", action="store_true", help="No progress bar.")
+    for flag, name, typ, multiple, help_ in RECIPE_OPTIONS:
+        if typ is bool:
+            p.add_argument(flag, dest=name, action="store_true", default=None, help=help_)
+        elif multiple:
+            p.add_argument(flag, dest=name, action="append", help=help_ + " (repeatable)")
+        else:
+            p.add_argument(flag, dest=name, type=typ, help=help_)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sslang.neural.train`` (and of torchrun)."""
+    args = vars(_parser().parse_args(argv))
+    config, resume, force, quiet = args.pop("config"), args.pop("resume"), args.pop("force"), args.pop("quiet")
+    try:
+        recipe = recipe_from(config, args)
+        train(recipe, resume=resume, force=force, progress=not quiet)
+    except SslangError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

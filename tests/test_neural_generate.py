@@ -1,0 +1,97 @@
+"""Generation through ``SceneScriptModel.generate`` and ``Predictor``: origin-aware masks, prefix
+completion, and beam search with the reordered KV cache (on an untrained tiny model)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from sslang import load_language  # noqa: E402
+from sslang.automaton import build_automaton  # noqa: E402
+from sslang.decoding import Sampling  # noqa: E402
+from sslang.neural.inference import Predictor, voxel_batch  # noqa: E402
+from sslang.neural.model import build_model  # noqa: E402
+from sslang.voxels import voxelize  # noqa: E402
+
+WALLS = """\
+make_wall, id=0, a_x=10.0, a_y=20.0, a_z=0.0, b_x=14.0, b_y=20.0, b_z=0.0, height=2.5, thickness=0.0
+make_wall, id=1, a_x=14.0, a_y=20.0, a_z=0.0, b_x=14.0, b_y=23.0, b_z=0.0, height=2.5, thickness=0.0
+"""
+
+
+@pytest.fixture(scope="module")
+def lang():
+    return load_language()
+
+
+@pytest.fixture(scope="module")
+def model(lang):
+    torch.manual_seed(0)
+    return build_model("tiny", lang.tokenizer("native")).eval()
+
+
+@pytest.fixture(scope="module")
+def restless(lang):
+    """An untrained model that never stops before the grammar makes it: long, busy sequences."""
+    torch.manual_seed(0)
+    m = build_model("tiny", lang.tokenizer("native")).eval()
+    m.decoder.head[-1].bias.data[lang.tokenizer("native").stop] = -1e4
+    return m
+
+
+def _clouds(n: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(3)
+    return [rng.uniform([10.0, 20.0, 0.0], [14.0 + i, 23.0, 2.5], size=(400, 3)) for i in range(n)]
+
+
+def test_beam_search_with_the_cache_equals_recomputing_the_prefix(lang, restless):
+    model = restless
+    auto = build_automaton(lang, "native")
+    voxels = [voxelize(c) for c in _clouds(2)]
+    batch = voxel_batch(voxels)
+    origins = [v.origin for v in voxels]
+    cached = model.generate(batch, auto, max_length=60, beam=3, origins=origins)
+    full = model.generate(batch, auto, max_length=60, beam=3, origins=origins, use_cache=False)
+    for a, b in zip(cached.tokens, full.tokens, strict=True):
+        assert a.tolist() == b.tolist()
+        assert auto.accepts(a, 60) and len(a) > 40
+    np.testing.assert_allclose(cached.logprob, full.logprob, rtol=1e-4, atol=1e-4)
+    for lp, toks in zip(cached.logprob, cached.token_logprobs, strict=True):
+        assert lp == pytest.approx(float(toks.astype(np.float64).sum()), abs=1e-3)
+    # The beams were really reordered: a different sequence than greedy decoding's.
+    greedy = model.generate(batch, auto, max_length=60, origins=origins)
+    assert any(a.tolist() != b.tolist() for a, b in zip(cached.tokens, greedy.tokens, strict=True))
+
+
+def test_prefix_completion_keeps_the_walls_and_stays_in_the_grammar(lang, model):
+    walls = lang.read(WALLS)
+    predictor = Predictor(model, lang)
+    assert len(predictor.predict(_clouds(1), max_tokens=80)[0].scene) < 2  # alone, it writes (almost) nothing
+    for beam in (1, 2):
+        preds = predictor.predict(_clouds(2), prefix=walls, max_tokens=80, beam=beam)
+        for p in preds:
+            assert p.prefix_entities == 2
+            assert predictor.automaton.accepts(p.tokens, 80)
+            kept = p.scene.of("make_wall")[:2]
+            for got, want in zip(kept, walls.of("make_wall"), strict=True):
+                for key in ("a_x", "a_y", "b_x", "b_y", "height"):
+                    assert abs(got[key] - want[key]) <= 0.026, (key, got[key], want[key])
+            lang.read(p.scene.write())  # shifted back to world coordinates, still inside every range
+
+
+def test_the_mask_follows_the_origin(lang, restless):
+    # A cloud near the top of the declared x range ([-50, 50] m), and a model that never stops early
+    # and samples hot: its coordinates are all over the place, yet every one must stay inside the
+    # range once shifted back (the mask knows the origin), so the written scene reads back.
+    auto = build_automaton(lang, "native")
+    v = voxelize(np.random.default_rng(1).uniform([45.05, 0.0, 0.0], [48.0, 3.0, 2.5], size=(300, 3)))
+    for seed in range(3):
+        out = restless.generate(
+            voxel_batch([v]), auto, max_length=120, origins=[v.origin], sampling=Sampling(temperature=3.0), seed=seed
+        )
+        assert out.origins[0] == pytest.approx(tuple(v.origin))
+        assert len(out.scenes[0]) > 5
+        lang.read(out.scenes[0].write())

@@ -1,0 +1,167 @@
+"""Training runs: bit-identical resume, run-folder refusals, the stairs fine-tune, DDP under torchrun, the CLI."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from click.testing import CliRunner  # noqa: E402
+
+from sslang import load_language  # noqa: E402
+from sslang.cli.main import main as cli  # noqa: E402
+from sslang.neural.checkpoint import load_checkpoint, read_metadata  # noqa: E402
+from sslang.neural.data import toy_room  # noqa: E402
+from sslang.neural.train import recipe_from, train  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+STAIRS = ROOT / "examples" / "stairs" / "stairs.lark"
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("rooms")
+    for i, (w, d) in enumerate([(3.0, 4.0), (5.0, 2.5), (6.0, 6.0), (2.0, 3.5)]):
+        toy_room(root / "data" / f"room{i}", w, d, door=i % 2 == 0, seed=i)
+    return root
+
+
+def _recipe(rooms: Path, out: Path, **kw):
+    base = {
+        "data": [str(rooms / "data")],
+        "out": str(out),
+        "steps": 10,
+        "batch_size": 2,
+        "lr": 5e-3,
+        "warmup": 3,
+        "augment": "any",
+        "translate": 0.3,
+        "val_fraction": 0.0,
+        "log_every": 2,
+        "ckpt_every": 4,
+        "cache_dir": str(rooms / "cache"),
+    }
+    base.update(kw)
+    return recipe_from("tiny", base)
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path).model.state_dict()
+
+
+def test_a_killed_and_resumed_run_is_bit_identical(rooms, tmp_path):
+    train(_recipe(rooms, tmp_path / "a"), progress=False)
+    r = _recipe(rooms, tmp_path / "b")
+    train(r, progress=False, stop_after=6)  # killed after step 6; the last checkpoint is step 4
+    assert read_metadata(tmp_path / "b" / "state.safetensors")["step"] == 4
+    train(r, resume=True, progress=False)
+    a, b = _weights(tmp_path / "a" / "model.safetensors"), _weights(tmp_path / "b" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    steps = [
+        int(line.split('"step": ')[1].split(",")[0].rstrip("}"))
+        for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert steps == [2, 4, 6, 8, 10]  # the lines after the checkpoint were rewritten, not doubled
+
+
+def test_the_run_folder_is_never_overwritten_silently(rooms, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    runner = CliRunner()
+    args = ["train", "--config", "tiny", "--data", str(rooms / "data"), "--out", str(out), "--steps", "2", "-q"]
+    args += ["--cache-dir", str(rooms / "cache"), "--val-fraction", "0"]
+    res = runner.invoke(cli, args)
+    assert res.exit_code == 1 and "not empty; use --resume" in res.output
+    res = runner.invoke(cli, [*args, "--resume"])
+    assert res.exit_code == 1 and "nothing to resume" in res.output
+    res = runner.invoke(cli, [*args, "--force"])
+    assert res.exit_code == 0, res.output
+    assert (out / "notes.txt").read_text() == "mine"  # --force replaces run files only
+    info = runner.invoke(cli, ["model", "info", str(out / "model.safetensors")])
+    assert info.exit_code == 0
+    assert "step         2" in info.output and "make_wall, make_door, make_window, make_bbox" in info.output
+    bad = runner.invoke(cli, ["model", "info", str(out / "notes.txt")])
+    assert bad.exit_code == 1 and "not a readable safetensors file" in bad.output
+
+
+def test_fine_tune_on_a_new_command(rooms, tmp_path):
+    """The stairs example: a base model, then `--init base --ext stairs.lark --data data-with-stairs`."""
+    train(_recipe(rooms, tmp_path / "base", steps=4, augment="none"), progress=False)
+    data = tmp_path / "stairs"
+    for i, src in enumerate(sorted((rooms / "data").iterdir())):
+        shutil.copytree(src, data / src.name)
+        f = data / src.name / "ase_scene_language.txt"
+        f.write_text(
+            f.read_text()
+            + f"make_stairs, id=6000, position_x=0.5, position_y=0.5, position_z=0.0, angle_z={0.5 * i!r}, "
+            "width=1.0, run=2.4, rise=1.2, steps=8\n"
+        )
+    res = CliRunner().invoke(
+        cli,
+        [
+            "train",
+            "--init",
+            str(tmp_path / "base" / "model.safetensors"),
+            "--ext",
+            str(STAIRS),
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "ft"),
+            "--steps",
+            "4",
+            "--batch-size",
+            "2",
+            "--val-fraction",
+            "0.3",
+            "--val-scenes",
+            "1",
+            "--val-every",
+            "4",
+            "--cache-dir",
+            str(rooms / "cache"),
+            "-q",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    ck = load_checkpoint(tmp_path / "ft" / "model.safetensors")
+    assert "make_stairs" in ck.language.commands
+    assert ck.info["init"]["remapped"] is True and ck.info["step"] == 4
+    assert ck.info["validation"]["step"] == 4
+    assert (tmp_path / "ft" / "curves.png").is_file()
+    # The fine-tuned weights load into the stairs language as it is installed (same hash).
+    assert load_checkpoint(tmp_path / "ft" / "model.safetensors", load_language([str(STAIRS)])).remapped is False
+
+
+def test_ddp_two_processes_match_one(rooms, tmp_path):
+    common = ["--config", "tiny", "--data", str(rooms / "data"), "--steps", "3", "--batch-size", "4"]
+    common += ["--augment", "none", "--translate", "0", "--val-fraction", "0", "--ckpt-every", "3"]
+    # Adam turns float-noise differences of near-zero gradients into steps of up to lr: keep lr moderate.
+    common += ["--lr", "1e-3", "--warmup", "3"]
+    common += ["--cache-dir", str(rooms / "cache"), "-q"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    ddp = subprocess.run(
+        [
+            *(sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"),
+            *("-m", "sslang.neural.train", *common, "--out", str(tmp_path / "ddp")),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    one = _recipe(rooms, tmp_path / "one", steps=3, batch_size=4, augment="none", translate=0.0, ckpt_every=3, lr=1e-3)
+    single = train(one, progress=False)
+    assert single["step"] == 3
+    a, b = _weights(tmp_path / "ddp" / "model.safetensors"), _weights(tmp_path / "one" / "model.safetensors")
+    worst = max(float((a[k] - b[k]).abs().max()) for k in a)
+    assert worst < 1e-6
