@@ -4,7 +4,10 @@ Rows (see benchmarks/run.py):
 - encoder forward+backward at ``paper`` size on a real-size scene (about 70k voxels, simulated by
   ``sslang synth``), against spconv's CPU build on the same weights (outputs checked equal). spconv
   is benchmark-only: ``pip install spconv`` by hand (its CPU backward is patched here with
-  ``spconv.pytorch.ops.get_current_stream = lambda: 0``); without it the row says so;
+  ``spconv.pytorch.ops.get_current_stream = lambda: 0``); without it the row says so. spconv 2.3.8's
+  CPU build is not deterministic with 2 threads at this size (two runs of one SubMConv3d on the same
+  70k voxels differ by up to 3.4 on a few rows; ours is bit-stable and matches a brute-force sum
+  there), so the "max |difference|" row can be far from 0: compare with OMP_NUM_THREADS=1 (0.0 at 22k);
 - decoder training tokens/s (teacher forcing, forward+backward) for ``small`` and ``paper``;
 - greedy generation tokens/s with the KV cache against recomputing the prefix, batch 1 and 16, for
   ``small`` and ``paper``, and the time a ``paper`` decoder takes to write a 500-token scene

@@ -217,11 +217,34 @@ def test_stats_and_scan_of_a_synthesized_dataset(tmp_path, monkeypatch):
     assert (tmp_path / "scan" / "semidense_points.csv.gz").is_file()
 
 
-def test_predict():
-    # Placeholder for `sslang predict` (added by another engineer): once it is registered it must
-    # be run here on a scene of the test extension, and read its "# ext:" comment like the rest.
-    if "predict" not in LAZY_COMMANDS:
-        pytest.skip("sslang predict is not there yet")
-    r = run("predict", "--help")
-    assert r.exit_code == 0
-    assert "--ext" in r.output
+def test_predict(tmp_path):
+    # A model of the extended language writes the new command, under the grammar, with the
+    # extension's "# ext:" pragma; check and eval then read its output like any scene of the language.
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    from sslang.neural.checkpoint import save_checkpoint
+    from sslang.neural.data import toy_room
+    from sslang.neural.model import build_model
+
+    lang = load_language([str(LARK)])
+    tok = lang.tokenizer("native")
+    torch.manual_seed(0)
+    model = build_model("tiny", tok)
+    new = [c for c in lang.commands if c not in load_language().commands]
+    with torch.no_grad():  # untrained: make it write the new commands and never stop early
+        model.decoder.head[-1].bias[tok.stop] = -1e4
+        for c in new:
+            model.decoder.head[-1].bias[tok.command_token[c]] = 1e3
+    ckpt = tmp_path / "radiator.safetensors"
+    save_checkpoint(ckpt, model, lang, step=1)
+    toy_room(tmp_path / "scan" / "room", 4.0, 3.0, seed=1)
+    out = tmp_path / "pred"
+    r = run("predict", tmp_path / "scan", "-o", out, "--model", ckpt, "--max-tokens", "400", "-q")
+    assert r.exit_code == 0, r.output
+    text = (out / "room.txt").read_text()
+    assert text.startswith("# ext: ") and "radiator.lark" in text.splitlines()[0]
+    assert any(line.startswith(tuple(new)) for line in text.splitlines()), text
+    r = run("check", out / "room.txt")  # the pragma selects the language, no --ext
+    assert r.exit_code == 0, r.output
+    r = run("predict", tmp_path / "scan", "-o", tmp_path / "x.txt", "--model", ckpt, "--ext", "prim")
+    assert r.exit_code != 0 and "prim" in r.output  # a language other than the checkpoint's
