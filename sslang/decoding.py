@@ -266,8 +266,6 @@ def decode(
     batch, tokens, slots, logprobs = run.batch, run.tokens, run.slots, run.logprobs
     gen = torch.Generator(device=run.device).manual_seed(seed)
     cache: Any = None
-    calls = 0
-    buffer = None
     t = 1
     for t in range(1, run.width):
         forced = run.forced(t)
@@ -277,11 +275,7 @@ def decode(
                 break
             nxt = forced
         else:
-            logits, cache = step(tokens[:, :t], slots[:, :t], cache)
-            calls += 1
-            if buffer is None or buffer.dtype != logits.dtype or buffer.shape != logits.shape:
-                buffer = torch.empty_like(logits)
-            masked = batch.apply(logits, out=buffer)
+            masked, cache = run.masked_step(step, t, cache)
             free = forced < 0
             chosen = choose(masked, sampling, uniforms)
             lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
@@ -294,7 +288,7 @@ def decode(
         slots[:, t] = batch.slots
         if t % check_every == 0 and bool(batch.finished.all()):
             break
-    return run.collect(calls, t)
+    return run.collect(t)
 
 
 def beam_search(
@@ -353,8 +347,6 @@ def beam_search(
     scores = scores.view(-1)
     first = (torch.arange(batch_size, device=dev) * beam).unsqueeze(1)
     cache: Any = None
-    calls = 0
-    buffer = None
     t = 1
     for t in range(1, run.width):
         forced = run.forced(t)
@@ -363,11 +355,7 @@ def beam_search(
                 break
             nxt = forced  # one candidate per beam, at no cost: the order stays
         else:
-            logits, cache = step(tokens[:, :t], slots[:, :t], cache)
-            calls += 1
-            if buffer is None or buffer.dtype != logits.dtype or buffer.shape != logits.shape:
-                buffer = torch.empty_like(logits)
-            masked = batch.apply(logits, out=buffer)
+            masked, cache = run.masked_step(step, t, cache)
             free = forced < 0
             logp = torch.log_softmax(masked.float(), dim=-1)
             if not bool((torch.isfinite(logp.amax(dim=-1)) | ~free).all()):
@@ -394,7 +382,7 @@ def beam_search(
         batch.advance(nxt)
         slots[:, t] = batch.slots
     best = np.arange(batch_size) * beam  # top-k keeps each scene's beams sorted: the first is the best
-    return run.collect(calls, t, rows=best)
+    return run.collect(t, rows=best)
 
 
 class _Run:
@@ -422,6 +410,8 @@ class _Run:
         self.logprobs = torch.zeros((rows, width), dtype=torch.float32, device=dev)
         self.tokens[:, 0] = tok.start
         self.slots[:, 0] = tok.start_slot
+        self.calls = 0  # model calls
+        self._buffer: Any = None  # the masked logits, reused while their shape and dtype hold
         self.pre: Any = None
         self.prefix_lengths = np.ones(rows, dtype=np.int64)
         if prefix is not None:
@@ -433,6 +423,17 @@ class _Run:
                     self.prefix_lengths[b] = len(toks)
             self.pre = torch.from_numpy(pre).to(dev)
 
+    def masked_step(self, step: Callable[..., Any], t: int, cache: Any) -> tuple[Any, Any]:
+        """One model call on the first ``t`` positions, its logits masked by the grammar; (masked, cache)."""
+        import torch
+
+        logits, cache = step(self.tokens[:, :t], self.slots[:, :t], cache)
+        self.calls += 1
+        b = self._buffer
+        if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
+            b = self._buffer = torch.empty_like(logits)
+        return self.batch.apply(logits, out=b), cache
+
     def forced(self, t: int) -> Any:
         """The token each row must take at step ``t`` (the prefix's, or the grammar's only one), or -1."""
         forced = self.batch.forced()
@@ -441,12 +442,12 @@ class _Run:
         p = self.pre[:, t]
         return forced.where(p < 0, p)
 
-    def collect(self, calls: int, steps: int, rows: np.ndarray | None = None) -> Decoded:
+    def collect(self, steps: int, rows: np.ndarray | None = None) -> Decoded:
         tok = self.automaton.tokenizer
         tokens, slots, logprobs = (x.cpu().numpy() for x in (self.tokens, self.slots, self.logprobs))
         origins = self.batch.origins
         pick = np.arange(len(tokens)) if rows is None else rows
-        out = Decoded([], [], [], [], [], calls, steps, np.zeros(len(pick)), [], [])
+        out = Decoded([], [], [], [], [], self.calls, steps, np.zeros(len(pick)), [], [])
         for k, i in enumerate(pick):
             row, srow, lrow = tokens[i], slots[i], logprobs[i]
             stops = np.flatnonzero(row == tok.stop)
