@@ -7,6 +7,10 @@ tokenized in that shifted frame (``sslang tokenize --origin``). Both are cached 
 the points file, tokens by the language hash and profile, so a new language re-tokenizes but never
 re-reads a cloud.
 
+Targets are in canonical entity order by default (``order="canonical"``, the release's): each
+command's entities sorted by their points, so that the first wall is the one nearest the
+cloud's corner and not whichever the file listed first.
+
 Augmentation applies one random yaw about z and a translation to the cloud (its voxel means,
 re-voxelized) and to the program (:meth:`sslang.scene.Scene.transformed`, derived from the
 declarations). Every random draw is seeded by (seed, epoch, scene index): a run is reproducible
@@ -25,7 +29,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -38,7 +42,15 @@ from sslang.voxels import VOXEL_SIZE, voxelize
 
 from .model import VoxelBatch
 
+if TYPE_CHECKING:
+    from sslang.scene import Scene
+
+#: Entity orders of the training targets: ``canonical`` (the release's: each command's entities by
+#: their points as (z, y, x), :meth:`sslang.scene.Scene.canonical`) or ``file`` (as written).
+ORDERS = ("canonical", "file")
+
 __all__ = [
+    "ORDERS",
     "Augmentation",
     "Batch",
     "SceneDataset",
@@ -145,7 +157,11 @@ class SceneDataset(torch.utils.data.Dataset):
         max_tokens: int | None = None,
         cache_dir: str | Path | None = None,
         progress: bool = False,
+        order: str = "canonical",
     ):
+        if order not in ORDERS:
+            raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {order!r})")
+        self.order = order
         self.language = language
         self.profile = profile
         self.tokenizer = language.tokenizer(profile)
@@ -197,16 +213,20 @@ class SceneDataset(torch.utils.data.Dataset):
             origin = z["origin"]
             n_voxels = len(z["coords"])
         text_key = hashlib.sha256(lang_file.read_bytes()).hexdigest()[:32]
-        tdir = self.cache / "tokens" / f"{self.language.hash[:16]}-{self.profile}"
+        tdir = self.cache / "tokens" / f"{self.language.hash[:16]}-{self.profile}-{self.order}"
         tfile = tdir / f"{text_key}-{vkey}.npz"
         if not tfile.is_file():
-            scene = self.language.read_file(lang_file)
+            scene = self._ordered(self.language.read_file(lang_file))
             seq = self.tokenizer.tokenize(scene, origin=tuple(origin))
             tdir.mkdir(parents=True, exist_ok=True)
             _save_npz(tfile, tokens=seq.tokens, slots=seq.slots)
         with np.load(tfile) as z:
             tokens, slots = z["tokens"], z["slots"]
         return _Entry(folder, vfile, n_voxels, tokens, slots, origin)
+
+    def _ordered(self, scene: Scene) -> Scene:
+        # After the augmentation: the order follows the rotated geometry, as the model sees it.
+        return scene.canonical() if self.order == "canonical" else scene
 
     # -- items ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -242,7 +262,7 @@ class SceneDataset(torch.utils.data.Dataset):
             rot[:, 1] = s * world[:, 0] + c * world[:, 1] + shift[1]
             v = voxelize(rot, VOXEL_SIZE)
             coords, features, origin = v.coords, v.features, v.origin
-            scene = self.language.read_file(e.folder / LANGUAGE_FILE).transformed(yaw, shift)
+            scene = self._ordered(self.language.read_file(e.folder / LANGUAGE_FILE).transformed(yaw, shift))
             seq = self.tokenizer.tokenize(scene, origin=tuple(origin))
             tokens, slots = seq.tokens, seq.slots
         return {

@@ -4,9 +4,10 @@ and DistributedDataParallel under torchrun.
 A run is described by a :class:`Recipe`: a TOML or JSON file (``sslang train --config recipe.toml``)
 and/or flags (flags win). ``RUN/`` (``--out``) receives:
 
-- ``metrics.jsonl``: one JSON object per log line (step, loss, lr, tokens/s) and per validation
-  (loss, wall/door/window F1 at 5/10/20 cm, average F1);
-- ``curves.png``: the loss and F1 curves;
+- ``metrics.jsonl``: one JSON object per log line (step, the objective ``loss``, its cross-entropy
+  ``ce``, lr, tokens/s) and per validation (cross-entropy, the teacher-forced value error,
+  wall/door/window F1 at 5/10/20 cm, average F1);
+- ``curves.png``: the cross-entropy, value-error and F1 curves;
 - ``model.safetensors``: the latest weights with their language (see :mod:`.checkpoint`);
 - ``state.safetensors``: the same plus the optimizer state and the data position, for ``--resume``.
 
@@ -45,9 +46,11 @@ import torch
 
 from sslang.errors import SslangError
 from sslang.language import Language, load_language
+from sslang.tokenizer import Tokenizer
+from sslang.values import Real
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .data import Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
+from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
@@ -76,13 +79,28 @@ class Recipe:
         default="", metadata={"help": "Start from this checkpoint (fine-tune; its model config; remapped by meaning)."}
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
+    stop_at: int = field(
+        default=0,
+        metadata={"help": "End the run at this step, checkpointed, on the schedule of --steps (0: at --steps)."},
+    )
     batch_size: int = field(default=8, metadata={"help": "Global batch size (scenes)."})
     lr: float = field(default=2e-3, metadata={"help": "Peak learning rate."})
     min_lr_ratio: float = field(default=0.05, metadata={"help": "Final LR as a fraction of the peak."})
     warmup: int = field(default=100, metadata={"help": "Warm-up steps."})
     weight_decay: float = field(default=0.01, metadata={"help": "AdamW weight decay."})
     clip: float = field(default=1.0, metadata={"help": "Gradient norm clip (0: off)."})
+    distance_loss: float = field(
+        default=0.0,
+        metadata={
+            "help": "Weight of the expected distance E_p|v - v*| (in the field's unit, e.g. m) added to the "
+            "cross-entropy of real-valued tokens: an ordinal signal toward the right value (0: off)."
+        },
+    )
     seed: int = field(default=0, metadata={"help": "Seed (initialisation, data order, augmentation)."})
+    order: str = field(
+        default="canonical",
+        metadata={"help": "Entity order of the targets: canonical (the release's: by their points) or file."},
+    )
     augment: str = field(default="auto", metadata={"help": "Yaw augmentation: auto, any, quarter, none."})
     translate: float = field(default=0.5, metadata={"help": "Augmentation: max xy shift (m)."})
     max_tokens: int = field(default=0, metadata={"help": "Leave out scenes longer than this (0: the profile's cap)."})
@@ -158,11 +176,17 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         config_from_dict({**PRESETS[r.model].as_dict(), **r.model_overrides})
     except (ValueError, TypeError) as e:
         raise SslangError(f"model config: {e}") from None
+    if r.order not in ORDERS:
+        raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
     if r.augment not in ("auto", "any", "quarter", "none"):
         raise SslangError(f"augment must be auto, any, quarter or none (got {r.augment!r})")
     for name in ("steps", "batch_size"):
         if getattr(r, name) < 1:
             raise SslangError(f"{name} must be >= 1")
+    if not 0 <= r.stop_at <= r.steps:
+        raise SslangError(f"stop_at must be between 0 and steps ({r.steps}); got {r.stop_at}")
+    if not (r.distance_loss >= 0 and math.isfinite(r.distance_loss)):
+        raise SslangError(f"distance_loss must be a finite number >= 0 (got {r.distance_loss})")
     return r
 
 
@@ -304,14 +328,30 @@ def validate(
 
     model.eval()
     tok = dataset.tokenizer
+    real = RealSlots(tok, device)
     total, count = 0.0, 0
+    errors = []
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
-        n = int((b.lengths - 1).sum())
-        total += float(model.loss(b.voxels, b.tokens, b.slots, b.lengths)) * n
-        count += n
+        logits = model(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
+        target, slots = b.tokens[:, 1:], b.slots[:, 1:]
+        valid = torch.arange(target.shape[1], device=device)[None, :] < (b.lengths[:, None] - 1)
+        total += float(torch.nn.functional.cross_entropy(logits[valid].float(), target[valid], reduction="sum"))
+        count += int(valid.sum())
+        sel = valid & real.select(slots)
+        if sel.any():
+            errors.append(real.argmax_error(logits[sel], target[sel], slots[sel]).cpu())
     out: dict[str, Any] = {"val_loss": total / max(count, 1)}
+    if errors:
+        # Teacher-forced: how far the most likely value is from the true one, given the true prefix.
+        # It moves long before F1 does, since F1 needs every coordinate of an entity right.
+        e = torch.cat(errors)
+        out["val_value_error"] = {
+            "median": float(e.median()),
+            "mean": float(e.mean()),
+            "within_10cm": float((e <= 0.1).float().mean()),
+        }
     k = min(recipe.val_scenes, len(dataset))
     if k:
         auto = build_automaton(language, dataset.profile)
@@ -342,7 +382,8 @@ def validate(
 
 
 def plot_curves(run: Path) -> Path | None:
-    """``RUN/curves.png`` from ``metrics.jsonl``: training and validation loss, and F1 at 10 cm."""
+    """``RUN/curves.png`` from ``metrics.jsonl``: training and validation cross-entropy, the
+    teacher-forced value error, and F1 at 10 cm."""
     rows = _read_metrics(run / METRICS_FILE)
     if not rows:
         return None
@@ -351,8 +392,9 @@ def plot_curves(run: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    tr = [(r["step"], r["loss"]) for r in rows if "loss" in r]
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(14, 4))
+    # Cross-entropy on both sides ("ce"; runs before it was logged have only the objective).
+    tr = [(r["step"], r.get("ce", r["loss"])) for r in rows if "loss" in r]
     va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
     if tr:
         ax1.plot(*zip(*tr, strict=True), label="train")
@@ -362,17 +404,26 @@ def plot_curves(run: Path) -> Path | None:
     ax1.set_xlabel("step")
     ax1.set_ylabel("cross-entropy")
     ax1.legend()
+    err = [(r["step"], r["val_value_error"]) for r in rows if "val_value_error" in r]
+    if err:
+        steps = [s for s, _ in err]
+        ax2.plot(steps, [e["mean"] for _, e in err], "o-", label="mean")
+        ax2.plot(steps, [e["median"] for _, e in err], "o-", label="median")
+        ax2.set_yscale("log")
+        ax2.legend()
+    ax2.set_xlabel("step")
+    ax2.set_ylabel("teacher-forced value error (m)")
     for cls in ("wall", "door", "window"):
         pts = [(r["step"], r["f1"][cls]["10cm"]) for r in rows if cls in (r.get("f1") or {})]
         if pts:
-            ax2.plot(*zip(*pts, strict=True), "o-", label=f"{cls} F1@10cm")
+            ax3.plot(*zip(*pts, strict=True), "o-", label=f"{cls} F1@10cm")
     avg = [(r["step"], r["avg_f1"]) for r in rows if r.get("avg_f1") is not None]
     if avg:
-        ax2.plot(*zip(*avg, strict=True), "k--", label="average F1")
-    ax2.set_ylim(0, 1)
-    ax2.set_xlabel("step")
-    if ax2.get_lines():
-        ax2.legend()
+        ax3.plot(*zip(*avg, strict=True), "k--", label="average F1")
+    ax3.set_ylim(0, 1)
+    ax3.set_xlabel("step")
+    if ax3.get_lines():
+        ax3.legend()
     fig.tight_layout()
     path = run / CURVES_FILE
     tmp = run / f".{CURVES_FILE}.tmp{os.getpid()}.png"
@@ -442,6 +493,9 @@ def train(
     _barrier(d)
     language = load_language(recipe.ext)
     tok = language.tokenizer(recipe.profile)
+    real = RealSlots(tok, d.device)
+    if recipe.distance_loss > 0 and not bool((real.size > 0).any()):
+        raise SslangError(f"distance_loss needs real-valued value tokens; the {recipe.profile} profile has none")
     folders = find_scene_folders(recipe.data)
     if recipe.val:
         train_folders, val_folders = folders, find_scene_folders(recipe.val)
@@ -463,8 +517,11 @@ def train(
         max_tokens=max_tokens,
         cache_dir=cache,
         progress=progress and d.main,
+        order=recipe.order,
     )
-    val_set = SceneDataset(val_folders, language, recipe.profile, max_tokens=max_tokens, cache_dir=cache)
+    val_set = SceneDataset(
+        val_folders, language, recipe.profile, max_tokens=max_tokens, cache_dir=cache, order=recipe.order
+    )
     if d.main:
         for name, why in train_set.skipped + val_set.skipped:
             print(f"warning: {name}: left out: {why}", file=sys.stderr)
@@ -504,7 +561,7 @@ def train(
     if progress and d.main:
         from tqdm import tqdm
 
-        bar = tqdm(total=recipe.steps, initial=step, unit="step", desc="train", dynamic_ncols=True)
+        bar = tqdm(total=recipe.stop_at or recipe.steps, initial=step, unit="step", desc="train", dynamic_ncols=True)
 
     def checkpoint() -> None:
         if d.world > 1:
@@ -525,10 +582,11 @@ def train(
 
     model.train()
     t0 = time.perf_counter()
-    window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "n": 0}
+    window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "ce": 0.0, "n": 0}
     batches = bucket_batches(lengths, recipe.batch_size, seed=recipe.seed, epoch=epoch, voxels=voxel_counts)
     result: dict[str, Any] = {}
-    while step < recipe.steps:
+    end = recipe.stop_at or recipe.steps
+    while step < end:
         if stop_after is not None and step >= stop_after:
             break
         if position >= len(batches):
@@ -542,7 +600,7 @@ def train(
         batch = collate([train_set[i] for i in mine], tok.pad, tok.pad_slot).to(d.device)
         for g in opt.param_groups:
             g["lr"] = lr_at(recipe, step)
-        loss_sum, n_local = _loss_sum(net, batch)
+        loss_sum, n_local, ce_sum = _loss_sum(net, batch, real, recipe.distance_loss)
         n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
         (loss_sum * (d.world / n_global)).backward()
         if recipe.clip > 0:
@@ -550,20 +608,23 @@ def train(
         opt.step()
         opt.zero_grad(set_to_none=True)
         step += 1
-        mean_loss = _all_sum(loss_sum.detach().reshape(1), d).item() / n_global
+        sums = _all_sum(torch.stack([loss_sum.detach(), ce_sum]), d) / n_global
+        mean_loss, mean_ce = float(sums[0]), float(sums[1])
         window["tokens"] += int(n_global)
         window["scenes"] += len(global_batch)
         window["time"] += time.perf_counter() - clock
         window["loss"] += mean_loss
+        window["ce"] += mean_ce
         window["n"] += 1
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{mean_loss:.3f}", tok_s=f"{window['tokens'] / max(window['time'], 1e-9):.0f}")
-        if d.main and (step % recipe.log_every == 0 or step == recipe.steps):
+        if d.main and (step % recipe.log_every == 0 or step == end):
             row = {
                 "step": step,
                 "epoch": epoch,
                 "loss": window["loss"] / window["n"],
+                "ce": window["ce"] / window["n"],
                 "lr": lr_at(recipe, step - 1),
                 "tokens_per_s": window["tokens"] / max(window["time"], 1e-9),
                 "scenes_per_s": window["scenes"] / max(window["time"], 1e-9),
@@ -574,8 +635,8 @@ def train(
                 writer.add_scalar("train/loss", row["loss"], step)
                 writer.add_scalar("train/lr", row["lr"], step)
             result.update(row)
-            window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "n": 0}
-        if d.main and len(val_set) and (step % recipe.val_every == 0 or step == recipe.steps):
+            window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "ce": 0.0, "n": 0}
+        if d.main and len(val_set) and (step % recipe.val_every == 0 or step == end):
             v = validate(model, val_set, recipe, d.device, language)
             v["step"] = step
             history = v
@@ -588,7 +649,7 @@ def train(
             result.update(v)
             if bar is not None:
                 bar.write(f"step {step}: val loss {v['val_loss']:.4f}, average F1 {v.get('avg_f1')}")
-        if step % recipe.ckpt_every == 0 or step == recipe.steps:
+        if step % recipe.ckpt_every == 0 or step == end:
             checkpoint()
         _barrier(d)
     if bar is not None:
@@ -601,14 +662,63 @@ def train(
     return result
 
 
-def _loss_sum(net: torch.nn.Module, b: Batch) -> tuple[torch.Tensor, int]:
+class RealSlots:
+    """Per slot: whether its values are real numbers, their resolution and their count (native
+    profile), so that a value token's bin is a distance: the ordinal tables of the distance term
+    and of the teacher-forced value error."""
+
+    def __init__(self, tokenizer: Tokenizer, device: torch.device | str = "cpu"):
+        n = tokenizer.n_slots
+        self.offset = int(getattr(tokenizer, "value_offset", tokenizer.vocab_size))
+        self.width = tokenizer.vocab_size - self.offset
+        res, size = torch.zeros(n), torch.zeros(n, dtype=torch.int64)
+        for fs in tokenizer.fields.values():
+            for f in fs:
+                if f.kind == "real" and f.first_token == self.offset and isinstance(f.param.type, Real):
+                    res[f.slot], size[f.slot] = f.param.type.resolution, f.size
+        self.resolution, self.size = res.to(device), size.to(device)
+
+    def select(self, slots: torch.Tensor) -> torch.Tensor:
+        """The positions (a bool mask) whose slot is real-valued."""
+        return self.size[slots] > 0
+
+    def value_logits(self, logits: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[N, V] logits of N real-valued positions → [N, width] logits of their bins, -inf past each field's size."""
+        v = logits[:, self.offset :].float()
+        k = torch.arange(self.width, device=v.device)[None, :]
+        return v.masked_fill(k >= self.size[slots][:, None], float("-inf"))
+
+    def expected_distance(self, logits: torch.Tensor, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[N] E_p|v - v*| in each field's unit, p the model's distribution over the field's values."""
+        p = torch.softmax(self.value_logits(logits, slots), dim=-1)
+        k = torch.arange(self.width, device=p.device)[None, :]
+        d = (k - (target - self.offset)[:, None]).abs().float() * self.resolution[slots][:, None]
+        return (p * d).sum(-1)
+
+    def argmax_error(self, logits: torch.Tensor, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[N] |argmax - v*| in each field's unit (teacher-forced)."""
+        k = self.value_logits(logits, slots).argmax(-1)
+        return (k - (target - self.offset)).abs().float() * self.resolution[slots]
+
+
+def _loss_sum(
+    net: torch.nn.Module, b: Batch, real: RealSlots | None = None, distance: float = 0.0
+) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """The objective summed over the batch's next tokens (their cross-entropy, plus ``distance``
+    times the expected distance of the real-valued ones), the number of tokens, and the summed
+    cross-entropy alone (detached, for the logs)."""
     import torch.nn.functional as F
 
     logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
     target = b.tokens[:, 1:]
     valid = torch.arange(target.shape[1], device=target.device)[None, :] < (b.lengths[:, None] - 1)
-    loss = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
-    return loss, int(valid.sum())
+    ce = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
+    loss = ce
+    if distance > 0 and real is not None:
+        sel = valid & real.select(b.slots[:, 1:])
+        if sel.any():
+            loss = ce + distance * real.expected_distance(logits[sel], target[sel], b.slots[:, 1:][sel]).sum()
+    return loss, int(valid.sum()), ce.detach()
 
 
 def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:

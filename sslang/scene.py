@@ -246,6 +246,25 @@ class Scene:
         """The same scene (language, newline convention) with other entities."""
         return Scene(entities, self.language, final_newline=self.final_newline, filename=self.filename)
 
+    def canonical(self) -> Scene:
+        """The entities in canonical order: the release's order of training targets, derived from the
+        declarations (:func:`sslang.transform.canonical_order`).
+
+        >>> from sslang import load_language
+        >>> lang = load_language()
+        >>> scene = lang.read(
+        ...     "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\\n"
+        ...     "make_window, id=2001, wall0_id=0, wall1_id=-1, position_x=3.0, position_y=0.0, position_z=1.5, "
+        ...     "width=1.0, height=1.0\\n"
+        ...     "make_window, id=2000, wall0_id=0, wall1_id=-1, position_x=1.0, position_y=0.0, position_z=1.5, "
+        ...     "width=1.0, height=1.0\\n")
+        >>> [e.id for e in scene.canonical()]
+        [0, 2000, 2001]
+        """
+        from .transform import canonical_order
+
+        return canonical_order(self)
+
     def transformed(self, yaw: float = 0.0, translation: Sequence[float] = (0.0, 0.0, 0.0)) -> Scene:
         """The scene rotated by ``yaw`` (radians, about the z axis through the origin), then translated;
         derived from the declarations (see :mod:`sslang.transform`). A command that cannot follow the

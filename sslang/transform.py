@@ -10,6 +10,12 @@ a user's included, gets it without code:
   as ``Rz @ Ry @ Rx``) and other angles (relative to a host, e.g. a door's ``open_degree``) stay;
 - sizes, lengths, labels, enumerations, integers and references stay.
 
+:func:`canonical_order` sorts a scene's entities the way the release sorts its training targets,
+again from the declarations alone: within each command, by the ``coord{axis}`` points in declared
+order, each compared as (z, y, x) at its resolution (a wall by its ``a`` then its ``b`` corner,
+a door by its centre). A model trained on such targets never has to guess which of N walls the
+file happened to list first.
+
 A command that cannot follow a yaw is refused with an :class:`~sslang.errors.SslangError` naming it:
 a lone x or y coordinate (no partner to rotate with), or an axis-aligned box (``size_x`` /
 ``size_y`` without a yaw parameter) under a yaw that is not a multiple of 90° (quarter turns swap
@@ -39,7 +45,14 @@ if TYPE_CHECKING:
     from .declarations import CommandDecl
     from .scene import Entity, Scene
 
-__all__ = ["CommandTransform", "command_transform", "transform_entity", "transform_scene"]
+__all__ = [
+    "CommandTransform",
+    "canonical_order",
+    "command_transform",
+    "sort_key",
+    "transform_entity",
+    "transform_scene",
+]
 
 #: The type whose parameters are yaws about z.
 YAW_TYPE = "angle"
@@ -152,3 +165,53 @@ def transform_scene(scene: Scene, yaw: float = 0.0, translation: Sequence[float]
     for decl in {e.decl.name: e.decl for e in scene}.values():
         command_transform(decl).check(yaw)
     return scene.replace([transform_entity(e, yaw, translation) for e in scene])
+
+
+@lru_cache(maxsize=256)
+def _sort_fields(decl: CommandDecl) -> tuple[tuple[int, float], ...]:
+    """(index, resolution) of the coordinates a command's entities sort by: each point's z, y, x."""
+    groups: dict[str, dict[str, int]] = {}
+    for i, p in enumerate(decl.params):
+        if isinstance(p.type, Real) and p.type.axis:
+            groups.setdefault(_prefix(p.key, p.type.axis), {})[p.type.axis] = i
+    out = []
+    for axes in groups.values():
+        for axis in "zyx":
+            if axis in axes:
+                i = axes[axis]
+                out.append((i, float(decl.params[i].type.resolution) or 1e-6))  # type: ignore[attr-defined]
+    return tuple(out)
+
+
+def sort_key(entity: Entity) -> tuple[int, ...]:
+    """The key :func:`canonical_order` sorts ``entity`` by within its command: its points as (z, y, x),
+    in steps of each coordinate's resolution (so that values within a step tie, as their tokens do).
+
+    >>> from sslang import load_language
+    >>> w = load_language().read("make_wall, id=0, a_x=1.0, a_y=2.0, a_z=0.0, b_x=1.0, b_y=0.0, b_z=0.0, "
+    ...                          "height=2.5, thickness=0.0")[0]
+    >>> sort_key(w)
+    (0, 40, 20, 0, 0, 20)
+    """
+    return tuple(round(float(entity.values[i]) / res) for i, res in _sort_fields(entity.decl))  # type: ignore[arg-type]
+
+
+def canonical_order(scene: Scene) -> Scene:
+    """``scene`` with each command's entities sorted by :func:`sort_key` (ties keep file order), and
+    the commands in file order of their first entity. Ids and references are unchanged; the
+    native tokenizer renumbers references by emission order, so a door still names its wall.
+
+    >>> from sslang import load_language
+    >>> scene = load_language().read(
+    ...     "make_wall, id=0, a_x=4.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=3.0, b_z=0.0, height=2.5, thickness=0.0\\n"
+    ...     "make_wall, id=1, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\\n")
+    >>> [e.id for e in canonical_order(scene)]
+    [1, 0]
+    """
+    first: dict[str, int] = {}
+    for k, e in enumerate(scene.entities):
+        first.setdefault(e.decl.name, k)
+    order = sorted(
+        range(len(scene.entities)), key=lambda k: (first[scene.entities[k].decl.name], sort_key(scene.entities[k]), k)
+    )
+    return scene.replace([scene.entities[k] for k in order])

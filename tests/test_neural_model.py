@@ -62,7 +62,7 @@ def test_tiny_overfits_four_scenes(tmp_path):
     folders = find_scene_folders([tmp_path / "data"])
     preds = predictor.predict([load_scene_folder(f).points.xyz for f in folders], max_tokens=80)
     for f, p in zip(folders, preds, strict=True):
-        truth = lang.read_file(f / "ase_scene_language.txt")
+        truth = lang.read_file(f / "ase_scene_language.txt").canonical()  # the order it was trained on
         assert len(p.scene) == len(truth) == len(p.entity_logprobs)
         for a, b in zip(p.scene.of("make_wall"), truth.of("make_wall"), strict=True):
             assert abs(a["b_x"] - b["b_x"]) <= 0.026 and abs(a["b_y"] - b["b_y"]) <= 0.026

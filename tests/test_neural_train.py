@@ -17,9 +17,10 @@ from click.testing import CliRunner  # noqa: E402
 
 from sslang import load_language  # noqa: E402
 from sslang.cli.main import main as cli  # noqa: E402
+from sslang.errors import SslangError  # noqa: E402
 from sslang.neural.checkpoint import load_checkpoint, read_metadata  # noqa: E402
 from sslang.neural.data import toy_room  # noqa: E402
-from sslang.neural.train import recipe_from, train  # noqa: E402
+from sslang.neural.train import RealSlots, recipe_from, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STAIRS = ROOT / "examples" / "stairs" / "stairs.lark"
@@ -69,6 +70,58 @@ def test_a_killed_and_resumed_run_is_bit_identical(rooms, tmp_path):
         for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     ]
     assert steps == [2, 4, 6, 8, 10]  # the lines after the checkpoint were rewritten, not doubled
+
+
+def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
+    # stop_at ends a run at a step on the schedule of --steps; a resume without it then finishes
+    # the very run that was never stopped.
+    train(_recipe(rooms, tmp_path / "a"), progress=False)
+    r = _recipe(rooms, tmp_path / "b", stop_at=7)
+    train(r, progress=False)
+    assert read_metadata(tmp_path / "b" / "model.safetensors")["step"] == 7
+    train(_recipe(rooms, tmp_path / "b"), resume=True, progress=False)
+    a, b = _weights(tmp_path / "a" / "model.safetensors"), _weights(tmp_path / "b" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(SslangError, match="stop_at must be between 0 and steps"):
+        _recipe(rooms, tmp_path / "c", stop_at=11)
+
+
+def test_the_distance_term_knows_each_fields_bins():
+    tok = load_language().tokenizer("native")
+    real = RealSlots(tok)
+    a_x = next(f for f in tok.fields["make_wall"] if f.key == "a_x")
+    ref = next(f for f in tok.fields["make_door"] if f.key == "wall0_id")
+    assert real.select(torch.tensor([a_x.slot, ref.slot])).tolist() == [True, False]
+    # All of p on bin 10 and the target on bin 4: E|v - v*| is 6 bins of a_x's resolution.
+    logits = torch.full((1, tok.vocab_size), -1e4)
+    logits[0, real.offset + 10] = 0.0
+    target, slots = torch.tensor([real.offset + 4]), torch.tensor([a_x.slot])
+    res = a_x.param.type.resolution
+    assert real.expected_distance(logits, target, slots).item() == pytest.approx(6 * res)
+    assert real.argmax_error(logits, target, slots).item() == pytest.approx(6 * res)
+    # Half on bin 4, half on bin 8: E|v - v*| = 2 bins. Bins past the field's size never count.
+    logits[0, real.offset + 10] = -1e4
+    logits[0, real.offset + 4] = logits[0, real.offset + 8] = 0.0
+    logits[0, real.offset + a_x.size :] = 50.0
+    assert real.expected_distance(logits, target, slots).item() == pytest.approx(2 * res, rel=1e-4)
+
+
+def test_the_distance_term_trains_and_resumes_bit_for_bit(rooms, tmp_path):
+    train(_recipe(rooms, tmp_path / "a", distance_loss=1.0), progress=False)
+    r = _recipe(rooms, tmp_path / "b", distance_loss=1.0)
+    train(r, progress=False, stop_after=6)
+    train(r, resume=True, progress=False)
+    a, b = _weights(tmp_path / "a" / "model.safetensors"), _weights(tmp_path / "b" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    plain = _weights(_plain_run(rooms, tmp_path))
+    assert not all(torch.equal(a[k], plain[k]) for k in a)  # the term changes the gradients
+    with pytest.raises(SslangError, match="the ase profile has none"):
+        train(_recipe(rooms, tmp_path / "c", distance_loss=1.0, profile="ase"), progress=False)
+
+
+def _plain_run(rooms: Path, tmp_path: Path) -> Path:
+    train(_recipe(rooms, tmp_path / "plain"), progress=False)
+    return tmp_path / "plain" / "model.safetensors"
 
 
 def test_the_run_folder_is_never_overwritten_silently(rooms, tmp_path):

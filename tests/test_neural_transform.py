@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from sslang import SslangError, load_language
 from sslang.declarations import Fragment
 from sslang.language import build_language
-from sslang.transform import command_transform
+from sslang.transform import command_transform, sort_key
 
 EXTENSIONS = [(), ("prim",), ("curved_wall",), ("door_state",), ("wall_prim",), ("pillar",)]
 
@@ -101,3 +101,60 @@ def test_a_command_that_cannot_rotate_is_refused_by_name():
         s.transformed(yaw=0.3)
     turned = s.transformed(yaw=math.pi / 2)[1]
     assert (turned["size_x"], turned["size_y"]) == (0.2, 0.4)
+
+
+@pytest.mark.parametrize("exts", EXTENSIONS, ids=lambda e: "+".join(e) or "base")
+def test_canonical_order_ignores_file_order_and_keeps_references(exts):
+    from sslang.synth.sampler import sample_scene
+
+    lang = load_language(exts)
+    tok = lang.tokenizer("native")
+    rng = np.random.default_rng(7)
+    for index in range(4):
+        scene = sample_scene(lang, seed=5, index=index)
+        shuffled = scene.replace([scene.entities[k] for k in rng.permutation(len(scene))])
+        a, b = scene.canonical(), shuffled.canonical()
+        # The same targets whatever order the file lists its entities in...
+        assert np.array_equal(tok.tokenize(a).tokens, tok.tokenize(b).tokens)
+        # ...the same entities (ids and references untouched)...
+        assert sorted((e.command, repr(e.values)) for e in a) == sorted((e.command, repr(e.values)) for e in scene)
+        walls = [sort_key(e) for e in a if e.command == "make_wall"]
+        assert walls == sorted(walls)
+
+
+def test_canonical_order_keeps_each_door_on_its_wall():
+    lang = load_language()
+    tok = lang.tokenizer("native")
+    from sslang.synth.sampler import sample_scene
+
+    scene = sample_scene(lang, seed=2, index=1)
+    walls = {e.id: e for e in scene if e.command == "make_wall"}
+    back = tok.detokenize(tok.tokenize(scene.canonical()).tokens)
+    back_walls = {e.id: e for e in back if e.command == "make_wall"}
+    keys = ("a_x", "a_y", "b_x", "b_y")
+    for e, f in zip(
+        sorted((e for e in scene.canonical() if e.command == "make_door"), key=lambda e: e.id),
+        sorted((e for e in back if e.command == "make_door"), key=lambda e: e.id),
+        strict=True,
+    ):
+        w, v = walls[e["wall0_id"]], back_walls[f["wall0_id"]]
+        assert all(abs(w[k] - v[k]) <= 0.05 for k in keys)
+
+
+def test_the_dataset_targets_are_in_canonical_order(tmp_path):
+    pytest.importorskip("torch")
+    from sslang.neural.data import SceneDataset, toy_room
+
+    lang = load_language()
+    tok = lang.tokenizer("native")
+    folder = toy_room(tmp_path / "room", 4.0, 3.0, door=True)
+    scene = lang.read_file(folder / "ase_scene_language.txt")
+    canon = SceneDataset([folder], lang, cache_dir=tmp_path / "cache")[0]
+    file = SceneDataset([folder], lang, cache_dir=tmp_path / "cache", order="file")[0]
+    origin = tuple(canon["origin"])
+    assert canon["tokens"].tolist() == tok.tokenize(scene.canonical(), origin=origin).tokens.tolist()
+    assert file["tokens"].tolist() == tok.tokenize(scene, origin=origin).tokens.tolist()
+    # The toy room lists its walls around the loop; (z, y, x) order takes the far side left first.
+    assert [e.id for e in scene.canonical() if e.command == "make_wall"] == [0, 1, 3, 2]
+    with pytest.raises(SslangError, match="order must be one of canonical, file"):
+        SceneDataset([folder], lang, cache_dir=tmp_path / "cache", order="random")

@@ -163,7 +163,7 @@ def test_a_seed_sweep_of_2000_scenes_never_raises(style):
 
 
 def test_unknown_style_and_objects_are_errors():
-    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase"):
+    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase, room"):
         get_style("loft")
     with pytest.raises(SslangError, match="objects must be one of none, boxes"):
         get_style("ase", objects="all")
@@ -186,6 +186,20 @@ def test_cli_style_and_objects(tmp_path):
     res = r.invoke(main, ["synth", "--out", str(boxes), "--scenes", "1", "--no-points", "-q", "--objects", "boxes"])
     assert res.exit_code == 0, res.output
     assert "make_bbox" in (scene_dir(boxes, 0) / "ase_scene_language.txt").read_text()
+
+
+def test_room_style_is_ase_with_one_room(tmp_path):
+    # The first stage of the shipped model's curriculum: one room a scene, ASE conventions otherwise.
+    from sslang.cli.synth import synth_command
+    from sslang.synth.dataset import MARKER, generate_scene
+
+    assert sorted(STYLES) == sorted(next(p for p in synth_command.params if p.name == "style").type.choices)
+    for i in range(6):
+        generate_scene(tmp_path, i, 5, points=False, style="room")
+    infos = [json.loads((scene_dir(tmp_path, i) / MARKER).read_text()) for i in range(6)]
+    assert [info["rooms"] for info in infos] == [1] * 6
+    assert all(info["entities"]["make_door"] >= 1 for info in infos)  # the exterior door, as in ase
+    assert STYLES["room"].walk == STYLES["ase"].walk and STYLES["room"].sim == STYLES["ase"].sim
 
 
 def test_cli_scan_refuses_to_overwrite(tmp_path):

@@ -32,10 +32,13 @@ def _shard(value: str | None) -> tuple[int, int]:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @click.option(
     "--style",
-    type=click.Choice(["ase", "apartment"]),
+    type=click.Choice(["ase", "room", "apartment"]),
     default="ase",
     show_default=True,
-    help="ase: calibrated on real ASE scenes; apartment: grids of small rooms (README, Synthetic training data).",
+    help=(
+        "ase: calibrated on real ASE scenes; room: ase with one room per scene (a first training stage); "
+        "apartment: grids of small rooms (README, Synthetic training data)."
+    ),
 )
 @click.option(
     "--objects",

@@ -3,7 +3,7 @@
 A :class:`Style` bundles what ``sslang synth --style NAME`` draws from: the floor plans
 (:class:`~sslang.synth.plan.PlanOptions`), the walk (:class:`~sslang.synth.walk.WalkOptions`),
 the simulated scan (:class:`~sslang.synth.simulate.SimOptions`) and the conventions of the
-target file (object boxes, open wall loops, wall order). Two are shipped:
+target file (object boxes, open wall loops, wall order). Three are shipped:
 
 - ``ase`` (the default): calibrated on real Aria Synthetic Environments scenes
   (figures in the README): 1-5 rooms skewed to 1-3, large rooms, one wall height
@@ -12,6 +12,9 @@ target file (object boxes, open wall loops, wall order). Two are shipped:
   occasional open wall loop and wall lines out of id order; no object boxes in the
   target (the furniture stays in the scan as clutter); closed exterior doors,
   window frames, per-pixel density and an ASE-like walk.
+- ``room``: the ``ase`` style with one room per scene (4-10 walls, about 60 layout tokens):
+  the first stage of a training curriculum, where a model learns to read walls off the cloud
+  before it meets whole floors.
 - ``apartment``: the generator before the ``ase`` style: grids of 1-10 small rooms,
   some diagonal walls, object boxes in the target, holes for openings, a loop walk.
 
@@ -25,7 +28,7 @@ Scene ``k`` of a dataset depends only on (seed, k, language, style).
 >>> len(full.of("make_bbox")) > 0, len(target.of("make_bbox")), target == s.target(full, seed=1, index=0)
 (True, 0, True)
 >>> sorted(STYLES)
-['apartment', 'ase']
+['apartment', 'ase', 'room']
 """
 
 from __future__ import annotations
@@ -143,6 +146,11 @@ def _shuffle_walls(ents: list[Entity], rng: np.random.Generator) -> list[Entity]
 
 STYLES: dict[str, Style] = {
     "ase": Style("ase", "calibrated on real ASE scenes: few large rooms, closed exterior doors, ASE-like walk"),
+    "room": Style(
+        "room",
+        "the ase style with one room per scene: a first curriculum stage for training",
+        plan=replace(PlanOptions(), min_rooms=1, max_rooms=1, room_weights=None),
+    ),
     "apartment": Style(
         "apartment",
         "grids of 1-10 small rooms with object boxes, open holes for openings, a loop walk",
