@@ -103,6 +103,16 @@ class Predictor:
         p.info = ck.info
         return p
 
+    @property
+    def target_order(self) -> str:
+        """The entity order the model was trained on: ``canonical`` (``sslang train --order``'s
+        default), or ``file`` for checkpoints trained before there was a choice."""
+        return str((self.info.get("train_args") or {}).get("order", "file"))
+
+    def in_target_order(self, scene: Scene) -> Scene:
+        """``scene`` (a prefix of known entities) in the order the model was trained to write them."""
+        return scene.canonical() if self.target_order == "canonical" else scene
+
     def voxelize(self, points: np.ndarray) -> Voxels:
         """A world-coordinate (N, 3) cloud → 5 cm voxels shifted to its minimum corner."""
         pts = np.asarray(points, dtype=np.float64)
@@ -131,13 +141,15 @@ class Predictor:
         ``max_tokens`` caps each sequence (default: the model's length); ``seed`` makes sampling
         reproducible (greedy ignores it). ``prefix`` (a Scene in world coordinates, say the known
         walls; one for every cloud or one per cloud, None for none) is completed: its entities come
-        first in the result (``prefix_entities`` of them). ``beam`` > 1 is beam search (greedy only).
+        first in the result (``prefix_entities`` of them), in the model's :attr:`target_order`.
+        ``beam`` > 1 is beam search (greedy only).
         """
         prefixes: list[Scene | None] | None = None
         if prefix is not None:
             prefixes = [prefix] * len(points_list) if isinstance(prefix, Scene) else list(prefix)
             if len(prefixes) != len(points_list):
                 raise SslangError(f"{len(prefixes)} prefixes for {len(points_list)} point clouds")
+            prefixes = [None if q is None else self.in_target_order(q) for q in prefixes]
         out: list[Prediction] = []
         for a in range(0, len(points_list), batch_size):
             voxels = [self.voxelize(p) for p in points_list[a : a + batch_size]]

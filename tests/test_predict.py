@@ -264,7 +264,7 @@ def test_prefix_completes_the_known_walls(tiny_ckpt, scenes, tmp_path):
     r = run(*args, "--prefix", walls)
     assert r.exit_code == 0, r.output
     pred = lang.read_file(out)
-    known = lang.read_file(walls)
+    known = lang.read_file(walls)  # a checkpoint without train_args keeps the file's order
     assert len(pred) > len(known)
     for a, b in zip(pred.of("make_wall")[: len(known)], known, strict=True):
         assert all(abs(a[k] - b[k]) <= 0.05 for k in ("a_x", "a_y", "b_x", "b_y"))  # within a resolution step
@@ -277,6 +277,27 @@ def test_prefix_completes_the_known_walls(tiny_ckpt, scenes, tmp_path):
     )
     assert r.exit_code == 1 and "no room_b.txt" in r.output
     assert (tmp_path / "o" / "room_a.txt").is_file()
+
+
+def test_a_prefix_takes_the_order_the_model_was_trained_on(tiny_ckpt, scenes, tmp_path):
+    from sslang.neural.checkpoint import load_checkpoint
+
+    lang = load_language()
+    ck = load_checkpoint(tiny_ckpt)
+    canonical = tmp_path / "canonical.safetensors"
+    save_checkpoint(canonical, ck.model, lang, step=1, train_args={"order": "canonical"})
+    gt = lang.read_file(scenes / "room_a" / "ase_scene_language.txt")
+    walls = tmp_path / "walls.ssl"
+    walls.write_text("".join(line for line in gt.write().splitlines(keepends=True) if line.startswith("make_wall")))
+    known = lang.read_file(walls)
+    assert [e.id for e in known.canonical()] != [e.id for e in known]  # the toy room lists walls off order
+    out = tmp_path / "full.txt"
+    args = ("predict", scenes / "room_a", "-o", out, "--model", canonical, "--max-tokens", "200", "-q")
+    r = run(*args, "--prefix", walls)
+    assert r.exit_code == 0, r.output
+    pred = lang.read_file(out).of("make_wall")[: len(known)]
+    for a, b in zip(pred, known.canonical(), strict=True):
+        assert all(abs(a[k] - b[k]) <= 0.05 for k in ("a_x", "a_y", "b_x", "b_y"))
 
 
 def test_beam_search_writes_valid_scenes(tiny_ckpt, scenes, tmp_path):

@@ -556,6 +556,7 @@ def predict_clouds(
             memory, mask = memory.repeat_interleave(beam, 0), mask.repeat_interleave(beam, 0)
         best: list[Any] = [None] * len(clouds)
         score = [-math.inf] * len(clouds)
+        known = None if prefixes is None else [None if q is None else predictor.in_target_order(q) for q in prefixes]
         for k in range(samples):
             dec = decode(
                 model.step_function(memory, mask),
@@ -566,7 +567,7 @@ def predict_clouds(
                 seed=seed + 7919 * k,
                 device=predictor.device,
                 origin=origins,
-                prefix=None if prefixes is None else list(prefixes),
+                prefix=known,
                 beam=beam,
                 reorder_cache=_reorder_kv if beam > 1 else None,
             )
