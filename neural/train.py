@@ -334,9 +334,7 @@ def validate(
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
-        logits = model(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
-        target, slots = b.tokens[:, 1:], b.slots[:, 1:]
-        valid = torch.arange(target.shape[1], device=device)[None, :] < (b.lengths[:, None] - 1)
+        logits, target, slots, valid = _next_tokens(model, b)
         total += float(torch.nn.functional.cross_entropy(logits[valid].float(), target[valid], reduction="sum"))
         count += int(valid.sum())
         sel = valid & real.select(slots)
@@ -557,11 +555,12 @@ def train(
     voxel_counts = train_set.voxel_counts()
     data_info = _data_hashes(recipe.data, train_folders)
     writer = _tensorboard(out, recipe, d)
+    end = recipe.stop_at or recipe.steps  # the last step this process runs
     bar = None
     if progress and d.main:
         from tqdm import tqdm
 
-        bar = tqdm(total=recipe.stop_at or recipe.steps, initial=step, unit="step", desc="train", dynamic_ncols=True)
+        bar = tqdm(total=end, initial=step, unit="step", desc="train", dynamic_ncols=True)
 
     def checkpoint() -> None:
         if d.world > 1:
@@ -585,7 +584,6 @@ def train(
     window = {"tokens": 0, "scenes": 0, "time": 0.0, "loss": 0.0, "ce": 0.0, "n": 0}
     batches = bucket_batches(lengths, recipe.batch_size, seed=recipe.seed, epoch=epoch, voxels=voxel_counts)
     result: dict[str, Any] = {}
-    end = recipe.stop_at or recipe.steps
     while step < end:
         if stop_after is not None and step >= stop_after:
             break
@@ -709,16 +707,23 @@ def _loss_sum(
     cross-entropy alone (detached, for the logs)."""
     import torch.nn.functional as F
 
-    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
-    target = b.tokens[:, 1:]
-    valid = torch.arange(target.shape[1], device=target.device)[None, :] < (b.lengths[:, None] - 1)
+    logits, target, slots, valid = _next_tokens(net, b)
     ce = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
     loss = ce
     if distance > 0 and real is not None:
-        sel = valid & real.select(b.slots[:, 1:])
+        sel = valid & real.select(slots)
         if sel.any():
-            loss = ce + distance * real.expected_distance(logits[sel], target[sel], b.slots[:, 1:][sel]).sum()
+            loss = ce + distance * real.expected_distance(logits[sel], target[sel], slots[sel]).sum()
     return loss, int(valid.sum()), ce.detach()
+
+
+def _next_tokens(net: torch.nn.Module, b: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Teacher forcing on a batch: the [B, T-1, V] logits, the target tokens and their slots, and
+    the mask of real (not padding) target positions."""
+    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
+    target, slots = b.tokens[:, 1:], b.slots[:, 1:]
+    valid = torch.arange(target.shape[1], device=target.device)[None, :] < (b.lengths[:, None] - 1)
+    return logits, target, slots, valid
 
 
 def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:

@@ -96,6 +96,15 @@ def _prefix(key: str, axis: str) -> str:
     return key[:-2] if key.endswith(f"_{axis}") else key
 
 
+def _coordinate_groups(decl: CommandDecl) -> dict[str, dict[str, int]]:
+    """The ``coord{axis}`` parameters grouped into points by key prefix: {prefix: {axis: index}}."""
+    groups: dict[str, dict[str, int]] = {}
+    for i, p in enumerate(decl.params):
+        if isinstance(p.type, Real) and p.type.axis:
+            groups.setdefault(_prefix(p.key, p.type.axis), {})[p.type.axis] = i
+    return groups
+
+
 @lru_cache(maxsize=256)
 def command_transform(decl: CommandDecl) -> CommandTransform:
     """The transform rules of a command, derived from its declaration.
@@ -105,7 +114,7 @@ def command_transform(decl: CommandDecl) -> CommandTransform:
     >>> t.points, t.yaws[0][0], t.swaps
     (((2, 3),), 5, ())
     """
-    groups: dict[str, dict[str, int]] = {}
+    groups = _coordinate_groups(decl)
     shifts = []
     yaws = []
     sizes: dict[str, int] = {}
@@ -114,7 +123,6 @@ def command_transform(decl: CommandDecl) -> CommandTransform:
         if not isinstance(t, Real):
             continue
         if t.axis:
-            groups.setdefault(_prefix(p.key, t.axis), {})[t.axis] = i
             shifts.append((i, "xyz".index(t.axis)))
         elif t.unit == "rad":
             if t.name == YAW_TYPE and not p.key.endswith(("_x", "_y")):
@@ -170,12 +178,8 @@ def transform_scene(scene: Scene, yaw: float = 0.0, translation: Sequence[float]
 @lru_cache(maxsize=256)
 def _sort_fields(decl: CommandDecl) -> tuple[tuple[int, float], ...]:
     """(index, resolution) of the coordinates a command's entities sort by: each point's z, y, x."""
-    groups: dict[str, dict[str, int]] = {}
-    for i, p in enumerate(decl.params):
-        if isinstance(p.type, Real) and p.type.axis:
-            groups.setdefault(_prefix(p.key, p.type.axis), {})[p.type.axis] = i
     out = []
-    for axes in groups.values():
+    for axes in _coordinate_groups(decl).values():
         for axis in "zyx":
             if axis in axes:
                 i = axes[axis]
