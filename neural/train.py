@@ -486,14 +486,15 @@ def train(
     if not recipe.data:
         raise SslangError("no training data (--data DIR)")
     out = Path(recipe.out)
-    if d.main:
-        _prepare_run(out, resume, force)
-    _barrier(d)
     language = load_language(recipe.ext)
     tok = language.tokenizer(recipe.profile)
     real = RealSlots(tok, d.device)
     if recipe.distance_loss > 0 and not bool((real.size > 0).any()):
         raise SslangError(f"distance_loss needs real-valued value tokens; the {recipe.profile} profile has none")
+    # The recipe is checked before RUN/ is made: a refused run leaves nothing behind.
+    if d.main:
+        _prepare_run(out, resume, force)
+    _barrier(d)
     folders = find_scene_folders(recipe.data)
     if recipe.val:
         train_folders, val_folders = folders, find_scene_folders(recipe.val)

@@ -117,6 +117,7 @@ def test_the_distance_term_trains_and_resumes_bit_for_bit(rooms, tmp_path):
     assert not all(torch.equal(a[k], plain[k]) for k in a)  # the term changes the gradients
     with pytest.raises(SslangError, match="the ase profile has none"):
         train(_recipe(rooms, tmp_path / "c", distance_loss=1.0, profile="ase"), progress=False)
+    assert not (tmp_path / "c").exists()  # refused before its run folder was made
 
 
 def _plain_run(rooms: Path, tmp_path: Path) -> Path:
