@@ -135,6 +135,7 @@ class Predictor:
         batch_size: int = 8,
         prefix: Scene | Sequence[Scene | None] | None = None,
         beam: int = 1,
+        samples: int = 1,
     ) -> list[Prediction]:
         """Decode one scene per cloud, ``batch_size`` clouds at a time; scenes in world coordinates.
 
@@ -142,8 +143,11 @@ class Predictor:
         reproducible (greedy ignores it). ``prefix`` (a Scene in world coordinates, say the known
         walls; one for every cloud or one per cloud, None for none) is completed: its entities come
         first in the result (``prefix_entities`` of them), in the model's :attr:`target_order`.
-        ``beam`` > 1 is beam search (greedy only).
+        ``beam`` > 1 is beam search (greedy only). ``samples`` > 1 draws that many sequences per
+        cloud (one encoding) and keeps the one of the highest mean token log-probability.
         """
+        if samples < 1:
+            raise SslangError(f"samples must be >= 1, got {samples}")
         prefixes: list[Scene | None] | None = None
         if prefix is not None:
             prefixes = [prefix] * len(points_list) if isinstance(prefix, Scene) else list(prefix)
@@ -154,26 +158,34 @@ class Predictor:
         for a in range(0, len(points_list), batch_size):
             voxels = [self.voxelize(p) for p in points_list[a : a + batch_size]]
             batch = voxel_batch(voxels).to(self.device)
-            dec = self.model.generate(
-                batch,
-                self.automaton,
-                sampling=sampling,
-                max_length=max_tokens,
-                seed=seed + a,
-                origins=[v.origin for v in voxels],
-                prefix=None if prefixes is None else prefixes[a : a + batch_size],
-                beam=beam,
-            )
-            for i, v in enumerate(voxels):
-                out.append(
-                    Prediction(
-                        dec.scenes[i],
-                        dec.entity_logprobs[i],
-                        dec.tokens[i],
-                        dec.token_logprobs[i],
-                        v.origin.copy(),
-                        len(v),
-                        dec.prefix_entities[i],
-                    )
+            encoded = self.model.encode(batch)
+            best: list[Prediction | None] = [None] * len(voxels)
+            score = [-np.inf] * len(voxels)
+            for k in range(samples):
+                dec = self.model.generate(
+                    batch,
+                    self.automaton,
+                    sampling=sampling,
+                    max_length=max_tokens,
+                    seed=seed + a + 7919 * k,
+                    origins=[v.origin for v in voxels],
+                    prefix=None if prefixes is None else prefixes[a : a + batch_size],
+                    beam=beam,
+                    encoded=encoded,
                 )
+                for i, v in enumerate(voxels):
+                    lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
+                    mean = float(lp.sum() / max(1, len(lp) - 1))
+                    if best[i] is None or mean > score[i]:
+                        score[i] = mean
+                        best[i] = Prediction(
+                            dec.scenes[i],
+                            dec.entity_logprobs[i],
+                            dec.tokens[i],
+                            dec.token_logprobs[i],
+                            v.origin.copy(),
+                            len(v),
+                            dec.prefix_entities[i],
+                        )
+            out.extend(p for p in best if p is not None)
         return out

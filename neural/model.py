@@ -225,6 +225,7 @@ class SceneScriptModel(nn.Module):
         prefix: Prefix | Sequence[Prefix | None] | None = None,
         beam: int = 1,
         use_cache: bool = True,
+        encoded: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> Decoded:
         """Constrained decoding of one scene per voxel set (:func:`sslang.decoding.decode`).
 
@@ -233,7 +234,9 @@ class SceneScriptModel(nn.Module):
         and the scenes come back shifted by them (without: in the voxels' shifted frame).
         ``prefix`` (a Scene such as the known walls, in the same frame as the scenes, or tokens; one
         for all or one per scene) is completed rather than decoded from nothing; ``beam`` > 1 is
-        beam search (greedy only), with the KV cache reordered between steps.
+        beam search (greedy only), with the KV cache reordered between steps. With the cache, finished
+        scenes leave the batch (``decode(compact=True)``). ``encoded``: :meth:`encode`'s result for
+        ``voxels`` when already computed (several samples of one batch).
         """
         auto = (
             language_or_automaton
@@ -243,7 +246,7 @@ class SceneScriptModel(nn.Module):
         cap = self.config.max_length if max_length is None else max_length
         if isinstance(cap, int):
             cap = min(cap, self.config.max_length, auto.max_length)
-        memory, mask = self.encode(voxels)
+        memory, mask = self.encode(voxels) if encoded is None else encoded
         step = self.step_function(memory, mask, use_cache=use_cache)
         return decode(
             step,
@@ -256,6 +259,7 @@ class SceneScriptModel(nn.Module):
             origin=None if origins is None else [tuple(float(x) for x in o) for o in origins],
             prefix=prefix,
             beam=beam,
+            compact=use_cache,
         )
 
 

@@ -219,6 +219,7 @@ def decode(
     beam: int = 1,
     reorder_cache: ReorderCache | None = None,
     check_every: int = 16,
+    compact: bool = False,
 ) -> Decoded:
     """Decode ``batch_size`` scenes with ``step`` under ``automaton``; see the module docstring.
 
@@ -242,6 +243,12 @@ def decode(
     way); deciding that needs one host synchronisation per step, and the loop also checks every
     ``check_every`` steps whether all sequences are finished. A row whose logits leave no legal
     choice raises :class:`DecodeError` at that step.
+
+    ``compact`` drops finished sequences from the model's batch (at those checks): the step
+    function then sees only the rows still open, in their order, and its cache is cut to them with
+    ``reorder_cache(cache, kept)`` (default: as in :func:`beam_search`, where an object's
+    ``reorder`` must accept fewer rows). The outputs are the same; a batch of scenes of different
+    lengths then costs about the sum of their lengths instead of the longest one times the batch.
     """
     if beam != 1:
         if beam < 1:
@@ -286,8 +293,12 @@ def decode(
         tokens[:, t] = nxt
         batch.advance(nxt)
         slots[:, t] = batch.slots
-        if t % check_every == 0 and bool(batch.finished.all()):
-            break
+        if t % check_every == 0:
+            finished = batch.finished
+            if bool(finished.all()):
+                break
+            if compact and cache is not None:
+                cache = run.compact(cache, finished, reorder_cache)
     return run.collect(t)
 
 
@@ -411,6 +422,7 @@ class _Run:
         self.tokens[:, 0] = tok.start
         self.slots[:, 0] = tok.start_slot
         self.calls = 0  # model calls
+        self.open_rows: Any = None  # the rows the model still runs (decode(compact=True)); None: all
         self._buffer: Any = None  # the masked logits, reused while their shape and dtype hold
         self.pre: Any = None
         self.prefix_lengths = np.ones(rows, dtype=np.int64)
@@ -427,12 +439,30 @@ class _Run:
         """One model call on the first ``t`` positions, its logits masked by the grammar; (masked, cache)."""
         import torch
 
-        logits, cache = step(self.tokens[:, :t], self.slots[:, :t], cache)
+        rows = self.open_rows
+        if rows is None:
+            logits, cache = step(self.tokens[:, :t], self.slots[:, :t], cache)
+        else:  # compacted: the model sees the open rows only; finished ones are forced to PAD anyway
+            part, cache = step(self.tokens[rows, :t], self.slots[rows, :t], cache)
+            logits = part.new_zeros((len(self.tokens), part.shape[1])).index_copy_(0, rows, part)
         self.calls += 1
         b = self._buffer
         if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
             b = self._buffer = torch.empty_like(logits)
         return self.batch.apply(logits, out=b), cache
+
+    def compact(self, cache: Any, finished: Any, reorder: ReorderCache | None) -> Any:
+        """Drop the rows that finished since the last call from the model's batch (``decode(compact=True)``)."""
+        import torch
+
+        rows = self.open_rows
+        if rows is None:
+            rows = torch.arange(len(self.tokens), device=self.device)
+        keep = torch.nonzero(~finished[rows]).squeeze(1)
+        if len(keep) == len(rows):
+            return cache
+        self.open_rows = rows[keep]
+        return _reorder_cache(cache, keep, len(rows)) if reorder is None else reorder(cache, keep)
 
     def forced(self, t: int) -> Any:
         """The token each row must take at step ``t`` (the prefix's, or the grammar's only one), or -1."""
@@ -478,15 +508,17 @@ def _raise_bad(batch: BatchState, masked: Any, free: Any, t: int) -> None:
     raise DecodeError(f"step {t}: a row's log-probabilities are not finite")  # pragma: no cover - validate raises
 
 
-def _reorder_cache(cache: Any, parents: Any) -> Any:
-    """Every tensor in ``cache`` (tuples, lists, dicts) whose first dimension is the row count, indexed;
-    an object with a ``reorder(parents)`` method is reordered by it; numbers and strings are kept."""
+def _reorder_cache(cache: Any, parents: Any, rows: int | None = None) -> Any:
+    """Every tensor in ``cache`` (tuples, lists, dicts) whose first dimension is the row count (``rows``,
+    default ``len(parents)``), indexed; an object with a ``reorder(parents)`` method is reordered by it;
+    numbers and strings are kept."""
+    n = len(parents) if rows is None else rows
     if hasattr(cache, "index_select") and getattr(cache, "ndim", 0) >= 1:
-        return cache.index_select(0, parents.to(cache.device)) if cache.shape[0] == len(parents) else cache
+        return cache.index_select(0, parents.to(cache.device)) if cache.shape[0] == n else cache
     if isinstance(cache, tuple | list):
-        return type(cache)(_reorder_cache(c, parents) for c in cache)
+        return type(cache)(_reorder_cache(c, parents, n) for c in cache)
     if isinstance(cache, dict):
-        return {k: _reorder_cache(c, parents) for k, c in cache.items()}
+        return {k: _reorder_cache(c, parents, n) for k, c in cache.items()}
     if callable(getattr(cache, "reorder", None)):
         out = cache.reorder(parents)
         return cache if out is None else out

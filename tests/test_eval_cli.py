@@ -38,6 +38,25 @@ def test_two_files_print_the_tables(tmp_path):
     assert any(ln.startswith("chair") and ln.split()[1:5] == ["1", "1", "1.000", "1.000"] for ln in lines)
 
 
+def test_at_reports_a_threshold_outside_the_average(tmp_path):
+    # Walls 15 cm off: a miss at 10 cm, a hit at 20 cm, which is not one of the paper's 16 thresholds.
+    (tmp_path / "gt.txt").write_text(GT)
+    far = GT.replace("a_x=0.0", "a_x=0.15").replace("b_x=4.0", "b_x=4.15").replace("a_x=4.0", "a_x=4.15")
+    (tmp_path / "pred.txt").write_text(far)
+    args = ("eval", str(tmp_path / "pred.txt"), str(tmp_path / "gt.txt"))
+    plain, r = json.loads(run(*args, "--json").stdout), run(*args, "--json", "--at", "20", "--at", "10")
+    assert r.exit_code == 0, r.output
+    lay = json.loads(r.stdout)["layout"]
+    assert lay["classes"]["wall"]["f1_at"] == {"20": 1.0, "10": 0.0}
+    assert lay["classes"]["wall"]["avg_f1"] == plain["layout"]["classes"]["wall"]["avg_f1"]  # not averaged in
+    assert "f1_at" not in plain["layout"]["classes"]["wall"]
+    table = run(*args, "--at", "20").output.splitlines()
+    row = next(ln for ln in table if ln.startswith("F1 @ 20 cm"))
+    assert row.split()[4] == "1.000"  # the wall column
+    assert table.index(row) == next(i for i, ln in enumerate(table) if ln.startswith("F1 @ 10 cm")) + 1
+    assert run(*args, "--at", "0").exit_code == 2
+
+
 def _ase(root: Path, scenes: dict[str, str | None]) -> Path:
     for name, text in scenes.items():
         if text is not None:

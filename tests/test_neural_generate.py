@@ -95,3 +95,47 @@ def test_the_mask_follows_the_origin(lang, restless):
         assert out.origins[0] == pytest.approx(tuple(v.origin))
         assert len(out.scenes[0]) > 5
         lang.read(out.scenes[0].write())
+
+
+@torch.no_grad()
+def test_finished_scenes_leave_the_batch_and_change_nothing(lang, restless):
+    from sslang.decoding import decode
+
+    auto = build_automaton(lang, "native")
+    voxels = [voxelize(c) for c in _clouds(4)]
+    memory, mask = restless.encode(voxel_batch(voxels))
+    rows_seen: list[int] = []
+    inner = restless.step_function(memory, mask)
+
+    def step(tokens, slots, cache):
+        rows_seen.append(tokens.shape[0])
+        return inner(tokens, slots, cache)
+
+    kw = {"max_length": [24, 48, 80, 120], "origin": [tuple(v.origin) for v in voxels], "check_every": 8}
+    compacted = decode(step, auto, 4, compact=True, **kw)
+    plain = decode(restless.step_function(memory, mask), auto, 4, **kw)
+    assert rows_seen[0] == 4 and rows_seen[-1] == 1 and sorted(rows_seen, reverse=True) == rows_seen
+    for a, b in zip(compacted.tokens, plain.tokens, strict=True):
+        assert a.tolist() == b.tolist()
+    lengths = [len(t) for t in plain.tokens]  # the restless model runs to near each cap
+    assert sorted(lengths) == lengths and all(c - 12 < n <= c for n, c in zip(lengths, kw["max_length"], strict=True))
+    for a, b in zip(compacted.token_logprobs, plain.token_logprobs, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_compaction_cuts_a_plain_tensor_cache_to_the_open_rows(lang):
+    """A step function whose cache is a tensor of row identities: after compaction each row must still
+    see its own identity, or its scores (and tokens) would be another row's."""
+    from sslang.decoding import decode
+
+    auto = build_automaton(lang, "native")
+    v = auto.vocab_size
+
+    def step(tokens, slots, cache):
+        ids = torch.arange(tokens.shape[0]) if cache is None else cache
+        g = [torch.Generator().manual_seed(int(i) * 1000 + tokens.shape[1]) for i in ids]
+        return torch.stack([torch.randn(v, generator=x) for x in g]), ids
+
+    kw = {"max_length": [20, 40, 60], "sampling": Sampling(temperature=1.0), "seed": 2, "check_every": 4}
+    a, b = decode(step, auto, 3, compact=True, **kw), decode(step, auto, 3, **kw)
+    assert [t.tolist() for t in a.tokens] == [t.tolist() for t in b.tokens]

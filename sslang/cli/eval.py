@@ -36,6 +36,14 @@ _MAX_WARNINGS = 20
     show_default=True,
     help="Ground truth without any make_bbox: skip its object scores, or score predicted boxes as false positives.",
 )
+@click.option(
+    "--at",
+    "extra_cm",
+    type=click.FloatRange(min=0, min_open=True),
+    multiple=True,
+    metavar="CM",
+    help="Also report layout F1 at this distance (cm; repeatable), e.g. --at 20, outside the paper's average F1.",
+)
 @click.option("--no-per-scene", is_flag=True, help="Leave the per-scene rows out of --json.")
 @click.option("--force", is_flag=True, help="Write figures into a --plots folder that is not empty.")
 @ext_option
@@ -47,6 +55,7 @@ def eval_command(
     max_overlays: int,
     lenient: bool,
     unannotated: str,
+    extra_cm: tuple[float, ...],
     no_per_scene: bool,
     force: bool,
     exts: tuple[str, ...],
@@ -77,6 +86,7 @@ def eval_command(
     Examples:
       sslang eval pred.txt gt/ase_scene_language.txt
       sslang eval preds/ ase_val/ --json > scores.json
+      sslang eval preds/ ase_val/ --at 20                # and F1 at 20 cm
       sslang eval preds/ ase_val/ --plots figures/
     """
     from ..metrics.pairing import evaluate_paths
@@ -105,6 +115,7 @@ def eval_command(
             unannotated=unannotated,  # type: ignore[arg-type]
             on_scene=keep,
             trust_pragma=trust_pragmas(),
+            extra_cm=extra_cm,
         )
     except (SslangError, FileNotFoundError) as e:
         fail(str(e))

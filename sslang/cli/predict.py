@@ -14,7 +14,6 @@ is a folder of ``OUT/<scene>.txt``, which ``sslang eval OUT GT`` reads as it is.
 from __future__ import annotations
 
 import importlib.resources
-import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -540,49 +539,16 @@ def predict_clouds(
     are completed rather than predicted from nothing. ``beam`` > 1 is beam search; ``samples`` > 1 keeps,
     per cloud, the sample of the highest mean token log-probability.
     """
-    import torch
+    from ..decoding import GREEDY
 
-    from ..decoding import GREEDY, decode
-    from ..neural.inference import voxel_batch
-
-    sampling = sampling or GREEDY
-    model, auto = predictor.model, predictor.automaton
-    voxels = [predictor.voxelize(p) for p in clouds]
-    origins = [tuple(float(x) for x in v.origin) for v in voxels]
-    cap = min(max_tokens or model.config.max_length, model.config.max_length, auto.max_length)
-    with torch.no_grad():
-        memory, mask = model.encode(voxel_batch(voxels).to(predictor.device))
-        if beam > 1:  # the beams of scene i are rows i * beam .. i * beam + beam - 1
-            memory, mask = memory.repeat_interleave(beam, 0), mask.repeat_interleave(beam, 0)
-        best: list[Any] = [None] * len(clouds)
-        score = [-math.inf] * len(clouds)
-        known = None if prefixes is None else [None if q is None else predictor.in_target_order(q) for q in prefixes]
-        for k in range(samples):
-            dec = decode(
-                model.step_function(memory, mask),
-                auto,
-                len(clouds),
-                max_length=cap,
-                sampling=sampling,
-                seed=seed + 7919 * k,
-                device=predictor.device,
-                origin=origins,
-                prefix=known,
-                beam=beam,
-                reorder_cache=_reorder_kv if beam > 1 else None,
-            )
-            for i in range(len(clouds)):
-                lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
-                s = float(lp.sum() / max(1, len(lp) - 1))
-                if best[i] is None or s > score[i]:
-                    best[i], score[i] = (dec.scenes[i], dec.entity_logprobs[i]), s
-    return best
-
-
-def _reorder_kv(cache: Any, parents: Any) -> Any:
-    """A decoder KV cache with its rows taken from ``parents`` (beam search). The memory's K/V are the
-    same for every beam of a scene, and beams never move across scenes, so only self-attention moves."""
-    cache.self_kv = [
-        None if kv is None else (kv[0].index_select(0, parents), kv[1].index_select(0, parents)) for kv in cache.self_kv
-    ]
-    return cache
+    preds = predictor.predict(
+        clouds,
+        sampling=sampling or GREEDY,
+        samples=samples,
+        beam=beam,
+        max_tokens=max_tokens,
+        seed=seed,
+        prefix=None if prefixes is None else list(prefixes),
+        batch_size=max(1, len(clouds)),
+    )
+    return [(p.scene, p.entity_logprobs) for p in preds]

@@ -163,6 +163,8 @@ class Evaluation:
     scenes: list[SceneResult]
     warnings: list[str] = field(default_factory=list)
     thresholds_cm: tuple[float, ...] = THRESHOLDS_CM
+    #: further layout thresholds (cm) reported as ``f1_at`` beside the curve, outside the average
+    extra_cm: tuple[float, ...] = ()
     _summary: dict | None = field(default=None, repr=False)
 
     def summary(self) -> dict:
@@ -170,13 +172,24 @@ class Evaluation:
         if self._summary is None:
             self._summary = {
                 "scenes": len(self.scenes),
-                "layout": self._group("layout", np.asarray(self.thresholds_cm) / 100.0),
+                "layout": self._layout(),
                 "objects": self._group("objects", np.asarray(IOU_THRESHOLDS)),
                 "parts": self._group("parts", np.asarray(IOU_THRESHOLDS)),
                 "not_scored": self._not_scored(),
                 "warnings": list(self.warnings),
             }
         return self._summary
+
+    def _layout(self) -> dict:
+        out = self._group("layout", np.asarray(self.thresholds_cm) / 100.0)
+        if self.extra_cm:
+            extra = self._group("layout", np.asarray(self.extra_cm) / 100.0)
+            keys = [f"{t:g}" for t in self.extra_cm]
+            for cls, e in out["classes"].items():
+                e["f1_at"] = dict(zip(keys, extra["classes"][cls]["f1"], strict=True))
+            mean = extra["mean"]["f1"]
+            out["mean"]["f1_at"] = None if mean is None else dict(zip(keys, mean, strict=True))
+        return out
 
     def _not_scored(self) -> dict[str, dict[str, object]]:
         """Commands present in the scenes that are deliberately not scored, why, and how many."""
@@ -298,7 +311,20 @@ class Evaluation:
 
 
 def evaluate(
-    results: Iterable[SceneResult], warnings: Sequence[str] = (), thresholds_cm: Sequence[float] = THRESHOLDS_CM
+    results: Iterable[SceneResult],
+    warnings: Sequence[str] = (),
+    thresholds_cm: Sequence[float] = THRESHOLDS_CM,
+    extra_cm: Sequence[float] = (),
 ) -> Evaluation:
-    """Aggregate scene results (see the module docstring for the averaging)."""
-    return Evaluation(list(results), list(warnings), tuple(thresholds_cm))
+    """Aggregate scene results (see the module docstring for the averaging). ``extra_cm``: layout
+    thresholds (cm) reported too (``classes[c]["f1_at"]``), outside the average F1.
+
+    >>> from sslang import load_language
+    >>> gt = load_language().read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, "
+    ...                           "b_z=0.0, height=2.5, thickness=0.0")
+    >>> pred = load_language().read("make_wall, id=0, a_x=0.15, a_y=0.0, a_z=0.0, b_x=4.15, b_y=0.0, "
+    ...                             "b_z=0.0, height=2.5, thickness=0.0")
+    >>> evaluate([evaluate_scene(pred, gt)], extra_cm=(10, 20)).summary()["layout"]["classes"]["wall"]["f1_at"]
+    {'10': 0.0, '20': 1.0}
+    """
+    return Evaluation(list(results), list(warnings), tuple(thresholds_cm), tuple(extra_cm))

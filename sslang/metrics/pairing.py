@@ -21,7 +21,7 @@ instead). Ground truth must be valid: its errors are collected and raised as one
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,13 +120,15 @@ def evaluate_paths(
     unannotated: Unannotated = "skip",
     on_scene: Callable[[ScenePair, Scene | None, Scene, SceneResult], None] | None = None,
     trust_pragma: bool = False,
+    extra_cm: Sequence[float] = (),
 ) -> Evaluation:
     """Score prediction files against ground-truth files (two files, or two folders).
 
     ``on_scene`` is called after each scene (e.g. to draw overlays). Files are read with the
     extensions their ``# ext:`` comments name (``trust_pragma``: and may run the Python of those
-    named by path). Raises SceneError with every ground-truth diagnostic when some ground truth
-    is invalid, FileNotFoundError when ``gt`` is missing, SslangError when it holds no scene.
+    named by path); ``extra_cm`` are layout thresholds reported beside the paper's (:func:`evaluate`).
+    Raises SceneError with every ground-truth diagnostic when some ground truth is invalid,
+    FileNotFoundError when ``gt`` is missing, SslangError when it holds no scene.
 
     >>> import tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -168,4 +170,4 @@ def evaluate_paths(
             on_scene(pair, pred_scene, gt_scene, result)
     if gt_errors:
         raise SceneError(gt_errors)
-    return evaluate(results, warnings)
+    return evaluate(results, warnings, extra_cm=extra_cm)

@@ -53,17 +53,18 @@ def layout_table(ev: Evaluation) -> str:
     t = lay["thresholds"]
     header = [f"Layout ({_scenes(lay['mean']['scenes'])})", *names, "mean"]
     rows = []
-    for thr in TABLE_THRESHOLDS_CM:
-        if thr in t:
+    mean = lay["mean"]["f1"]
+    at = lay["mean"].get("f1_at") or {}
+    shown = sorted({*(x for x in TABLE_THRESHOLDS_CM if x in t), *(float(k) for k in at)})
+    for thr in shown:
+        if f"{thr:g}" in at:  # an extra threshold (sslang eval --at), outside the average
+            k = f"{thr:g}"
+            cells = [_num(classes[c]["f1_at"][k]) for c in names]
+            rows.append([f"F1 @ {thr:g} cm", *cells, _num(at[k])])
+        else:
             i = t.index(thr)
-            mean = lay["mean"]["f1"]
-            rows.append(
-                [
-                    f"F1 @ {thr:g} cm",
-                    *(_num(classes[c]["f1"][i]) for c in names),
-                    _num(None if mean is None else mean[i]),
-                ]
-            )
+            cells = [_num(classes[c]["f1"][i]) for c in names]
+            rows.append([f"F1 @ {thr:g} cm", *cells, _num(None if mean is None else mean[i])])
     rows.append(
         [f"average F1 ({len(t)} thresholds)", *(_num(classes[c]["avg_f1"]) for c in names), _num(lay["mean"]["avg_f1"])]
     )
