@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -136,10 +137,23 @@ RECIPE_OPTIONS: list[tuple[str, str, type, bool, str]] = [
 def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Recipe:
     """A Recipe from a TOML/JSON file (or a preset name given as ``path``) and flag overrides.
 
-    Unknown keys are an SslangError naming them. A ``[model]`` table in the file (or a dict
-    ``model``) sets ModelConfig fields on top of its ``preset`` key.
+    Unknown keys, values of the wrong type and values out of range are an SslangError naming the
+    key, located (``FILE:LINE:COL: error: ...``) when the file set it. A ``[model]`` table in the file
+    (or a dict ``model``) sets ModelConfig fields on top of its ``preset`` key.
+
+    >>> import tempfile, pathlib
+    >>> f = pathlib.Path(tempfile.mkdtemp()) / "r.toml"
+    >>> _ = f.write_text('steps = 500\\nlr = "fast"\\n')
+    >>> try:
+    ...     recipe_from(f)
+    ... except SslangError as e:
+    ...     print(str(e).replace(str(f), "r.toml"))
+    r.toml:2:1: error: lr must be a number, got 'fast' (a string)
+    >>> recipe_from(f, {"lr": 1e-3}).steps
+    500
     """
     data: dict[str, Any] = {}
+    src = _RecipeSource(None, "")
     if path:
         p = Path(path)
         if str(path) in PRESETS and not p.exists():
@@ -148,6 +162,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
             raise SslangError(f"--config {path}: neither a model preset ({', '.join(PRESETS)}) nor a recipe file")
         else:
             text = p.read_text(encoding="utf-8")
+            src = _RecipeSource(p, text)
             try:
                 if p.suffix == ".json":
                     data = json.loads(text)
@@ -156,7 +171,9 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
 
                     data = tomllib.loads(text)
             except ValueError as e:
-                raise SslangError(f"{p}: not a valid recipe ({e})") from None
+                raise SslangError(f"{p}: error: not a valid recipe ({e})") from None
+            if not isinstance(data, dict):
+                raise SslangError(f"{p}: error: a recipe is a table of keys, got {type(data).__name__}")
             if isinstance(data.get("model"), dict):
                 m = dict(data["model"])
                 data["model"] = m.pop("preset", "small")
@@ -165,29 +182,99 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         if v is None or v == () or v == []:
             continue
         data[k] = list(v) if isinstance(v, tuple) else v
-    known = {f.name for f in dataclasses.fields(Recipe)}
-    unknown = sorted(set(data) - known)
+        src.flags.add(k)
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(Recipe)}
+    unknown = sorted(set(data) - set(kinds))
     if unknown:
-        raise SslangError(f"unknown recipe keys: {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        raise SslangError(
+            f"{src.where(unknown[0])}error: unknown recipe key{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(unknown)} (known: {', '.join(sorted(kinds))})"
+        )
+    for k, v in data.items():
+        data[k] = _typed(k, v, kinds[k], src)
     r = Recipe(**data)
-    if r.model not in PRESETS:
-        raise SslangError(f"unknown model preset '{r.model}' (presets: {', '.join(PRESETS)})")
+
+    def check(ok: bool, key: str, message: str) -> None:
+        if not ok:
+            raise SslangError(f"{src.where(key)}error: {message}")
+
+    check(r.model in PRESETS, "model", f"unknown model preset '{r.model}' (presets: {', '.join(PRESETS)})")
     try:
         config_from_dict({**PRESETS[r.model].as_dict(), **r.model_overrides})
     except (ValueError, TypeError) as e:
-        raise SslangError(f"model config: {e}") from None
-    if r.order not in ORDERS:
-        raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
-    if r.augment not in ("auto", "any", "quarter", "none"):
-        raise SslangError(f"augment must be auto, any, quarter or none (got {r.augment!r})")
+        check(False, "model", f"model config: {e}")
+    check(r.order in ORDERS, "order", f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
+    check(
+        r.augment in ("auto", "any", "quarter", "none"),
+        "augment",
+        f"augment must be auto, any, quarter or none (got {r.augment!r})",
+    )
     for name in ("steps", "batch_size"):
-        if getattr(r, name) < 1:
-            raise SslangError(f"{name} must be >= 1")
-    if not 0 <= r.stop_at <= r.steps:
-        raise SslangError(f"stop_at must be between 0 and steps ({r.steps}); got {r.stop_at}")
-    if not (r.distance_loss >= 0 and math.isfinite(r.distance_loss)):
-        raise SslangError(f"distance_loss must be a finite number >= 0 (got {r.distance_loss})")
+        check(getattr(r, name) >= 1, name, f"{name} must be >= 1")
+    check(0 <= r.stop_at <= r.steps, "stop_at", f"stop_at must be between 0 and steps ({r.steps}); got {r.stop_at}")
+    for name in ("lr", "min_lr_ratio", "weight_decay", "clip", "distance_loss", "translate", "val_fraction"):
+        v = getattr(r, name)
+        check(v >= 0 and math.isfinite(v), name, f"{name} must be a finite number >= 0 (got {v})")
+    check(r.val_fraction < 1, "val_fraction", f"val_fraction must be below 1 (got {r.val_fraction})")
+    for name in ("warmup", "max_tokens", "val_scenes"):
+        check(getattr(r, name) >= 0, name, f"{name} must be >= 0 (got {getattr(r, name)})")
+    for name in ("val_every", "ckpt_every", "log_every"):
+        check(getattr(r, name) >= 1, name, f"{name} must be >= 1 (got {getattr(r, name)})")
     return r
+
+
+@dataclass
+class _RecipeSource:
+    """Where a recipe's keys came from: a file's text (for locations) and the flags that overrode it."""
+
+    path: Path | None
+    text: str
+    flags: set[str] = field(default_factory=set)
+
+    def where(self, key: str) -> str:
+        """``FILE:LINE:COL: `` of ``key`` in the file, ``FILE: `` if not found, ``""`` for a flag or no file."""
+        if self.path is None or key in self.flags:
+            return ""
+        names = {"model": ("preset", "model"), "model_overrides": ("model",)}.get(key, (key,))
+        toml = self.path.suffix != ".json"
+        patterns = [rf'^[ \t]*"?{re.escape(n)}"?[ \t]*=' if toml else rf'"{re.escape(n)}"\s*:' for n in names]
+        if toml and key.startswith("model"):
+            patterns.append(r"^[ \t]*\[model\]")
+        for pattern in patterns:
+            m = re.search(pattern, self.text, re.MULTILINE)
+            if m is not None:
+                line = self.text.count("\n", 0, m.start()) + 1
+                col = m.start() - (self.text.rfind("\n", 0, m.start()) + 1) + 1
+                col += len(m.group(0)) - len(m.group(0).lstrip(" \t"))
+                return f"{self.path}:{line}:{col}: "
+        return f"{self.path}: "
+
+
+def _typed(key: str, value: Any, kind: str, src: _RecipeSource) -> Any:
+    """``value`` as the Recipe field ``key`` of type ``kind`` wants it, or a located SslangError."""
+    what = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false"}
+    if kind == "float" and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if kind == "int" and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if (kind == "str" and isinstance(value, str)) or (kind == "bool" and isinstance(value, bool)):
+        return value
+    if kind.startswith("list"):
+        if isinstance(value, str):
+            return [value]
+        if isinstance(value, list | tuple) and all(isinstance(x, str) for x in value):
+            return list(value)
+        expected = "a list of strings"
+    elif kind.startswith("dict"):
+        if isinstance(value, dict):
+            return value
+        expected = "a table"
+    else:
+        expected = what.get(kind, kind)
+    got = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list"}.get(
+        type(value), type(value).__name__
+    )
+    raise SslangError(f"{src.where(key)}error: {key} must be {expected}, got {value!r} ({got})")
 
 
 def lr_at(r: Recipe, step: int) -> float:
@@ -796,7 +883,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         recipe = recipe_from(config, args)
         train(recipe, resume=resume, force=force, progress=not quiet)
     except SslangError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(str(e), file=sys.stderr)  # as sslang train prints it
         return 1
     finally:
         if int(os.environ.get("WORLD_SIZE", "1")) > 1:

@@ -86,6 +86,44 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         _recipe(rooms, tmp_path / "c", stop_at=11)
 
 
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("steps = 10\nbogus = 3\n", ":2:1: error: unknown recipe key bogus (known: "),
+        ('steps = 10\n  lr = "fast"\n', ":2:3: error: lr must be a number, got 'fast' (a string)"),
+        ("steps = 10\nbatch_size = 2.5\n", ":2:1: error: batch_size must be an integer, got 2.5 (a number)"),
+        ("steps = 0\n", ":1:1: error: steps must be >= 1"),
+        ("distance_loss = nan\n", ":1:1: error: distance_loss must be a finite number >= 0 (got nan)"),
+        ('data = ["a", 3]\n', ":1:1: error: data must be a list of strings, got ['a', 3] (a list)"),
+        ('steps = 5\n[model]\npreset = "huge"\n', ":3:1: error: unknown model preset 'huge'"),
+        ("[model]\nd_model = 100\nn_heads = 3\n", ":1:1: error: model config: d_model 100 must be a multiple"),
+        ("steps = [\n", ": error: not a valid recipe ("),
+    ],
+)
+def test_a_bad_recipe_file_is_a_located_error_not_a_traceback(tmp_path, text, message):
+    from click.testing import CliRunner
+
+    from sslang.cli import main
+
+    f = tmp_path / "recipe.toml"
+    f.write_text(text)
+    with pytest.raises(SslangError) as e:
+        recipe_from(f)
+    assert str(e.value).startswith(str(f) + message)
+    r = CliRunner().invoke(main, ["train", "--config", str(f), "--out", str(tmp_path / "r")])
+    assert r.exit_code == 1
+    assert message in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_flag_overrides_the_file_and_is_not_located_in_it(tmp_path):
+    f = tmp_path / "recipe.toml"
+    f.write_text('steps = 10\nlr = "fast"\n')
+    assert recipe_from(f, {"lr": 1e-3}).lr == 1e-3
+    with pytest.raises(SslangError, match=r"^error: steps must be >= 1$"):
+        recipe_from(f, {"lr": 1e-3, "steps": 0})
+
+
 def test_the_distance_term_knows_each_fields_bins():
     tok = load_language().tokenizer("native")
     real = RealSlots(tok)
