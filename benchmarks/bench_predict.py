@@ -5,6 +5,8 @@ Rows (see benchmarks/run.py):
   text), batch 1, greedy: sslang's loop (KV cache, forced tokens skip the model) against the
   release's loop on the same weights (batch 1, no cache, the whole prefix re-run every step, the
   model called for every token). Both run under the same mask and give the same tokens (checked);
+- the decode alone, both ways, and the time common to both (read, voxelize, encode), which bounds
+  the end-to-end ratio;
 - decode throughput at batch 8 (scenes/s, 8 scenes), against the same scenes one at a time;
 - the mask's share of a decode step, measured directly: the steps of the decoded scenes replayed,
   once through the model alone (cached steps) and once through the automaton alone (apply + advance).
@@ -104,6 +106,36 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
             "unit": "s",
             "baseline": f"release loop (no cache, prefix re-run): {mr:.3g} s",
             "ratio": mr / mo,
+        }
+    )
+
+    # Where the time goes: reading, voxelizing and encoding are the same in both loops, so the end-to-end
+    # ratio can never exceed (common + release decode) / common, however fast the decode is.
+    common, dec_ours, dec_rel = [], [], []
+    for f in folders:
+        t0 = time.perf_counter()
+        pts, _ = load_cloud(Source(f.name, f, "folder"), reach)
+        v = pred.voxelize(pts)
+        with torch.no_grad():
+            memory, mask = model.encode(voxel_batch([v]))
+        common.append(time.perf_counter() - t0)
+        length = min(cap or model.config.max_length, model.config.max_length, auto.max_length)
+        for use_cache, into in ((True, dec_ours), (False, dec_rel)):
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                step = model.step_function(memory, mask, use_cache=use_cache)
+                decode(step, auto, 1, max_length=length, skip_forced=use_cache, origin=[tuple(v.origin)])
+            into.append(time.perf_counter() - t0)
+    mc, mdo, mdr = (float(np.mean(x)) for x in (common, dec_ours, dec_rel))
+    rows.append(
+        {
+            "benchmark": "decode alone, batch 1",
+            "metric": f"s a scene (read + voxelize + encode, common to both loops: {mc:.3g} s; "
+            f"end-to-end ratio at most {(mc + mdr) / mc:.3g}x)",
+            "value": mdo,
+            "unit": "s",
+            "baseline": f"release loop: {mdr:.3g} s",
+            "ratio": mdr / mdo,
         }
     )
 

@@ -39,7 +39,15 @@ if TYPE_CHECKING:
     from sslang.language import Language
     from sslang.tokenizer import Tokenizer
 
-__all__ = ["PRESETS", "ModelConfig", "SceneScriptModel", "VoxelBatch", "build_model", "config_from_dict"]
+__all__ = [
+    "PRESETS",
+    "ModelConfig",
+    "SceneScriptModel",
+    "VoxelBatch",
+    "build_model",
+    "config_from_dict",
+    "next_token_targets",
+]
 
 
 @dataclass(frozen=True)
@@ -173,8 +181,7 @@ class SceneScriptModel(nn.Module):
     ) -> torch.Tensor:
         """Mean cross-entropy of every next token of the padded [B, T] targets (``lengths`` [B] real tokens)."""
         logits = self(voxels, tokens[:, :-1], slots[:, :-1])
-        target = tokens[:, 1:]
-        valid = torch.arange(target.shape[1], device=target.device)[None, :] < (lengths[:, None] - 1)
+        target, valid = next_token_targets(tokens, lengths)
         return F.cross_entropy(logits[valid].float(), target[valid])
 
     def step_function(self, memory: torch.Tensor, mask: torch.Tensor, *, use_cache: bool = True):
@@ -261,6 +268,19 @@ class SceneScriptModel(nn.Module):
             beam=beam,
             compact=use_cache,
         )
+
+
+def next_token_targets(tokens: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Teacher forcing's targets for padded [B, T] ``tokens`` (inputs ``tokens[:, :-1]``): the [B, T-1]
+    next tokens, and the mask of those that are real (``lengths`` [B] real tokens, START to STOP).
+
+    >>> target, valid = next_token_targets(torch.tensor([[1, 5, 2, 0], [1, 2, 0, 0]]), torch.tensor([3, 2]))
+    >>> target[valid].tolist()
+    [5, 2, 2]
+    """
+    target = tokens[:, 1:]
+    valid = torch.arange(target.shape[1], device=target.device)[None, :] < (lengths[:, None] - 1)
+    return target, valid
 
 
 def build_model(config: ModelConfig | str, tokenizer: Tokenizer) -> SceneScriptModel:

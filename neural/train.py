@@ -52,7 +52,7 @@ from sslang.values import Real
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
-from .model import PRESETS, SceneScriptModel, build_model, config_from_dict
+from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
 
@@ -494,7 +494,8 @@ def plot_curves(run: Path) -> Path | None:
         steps = [s for s, _ in err]
         ax2.plot(steps, [e["mean"] for _, e in err], "o-", label="mean")
         ax2.plot(steps, [e["median"] for _, e in err], "o-", label="median")
-        ax2.set_yscale("log")
+        ax2.set_yscale("symlog", linthresh=0.01)  # a median of exactly 0 (the right bin) stays on the plot
+        ax2.set_ylim(bottom=0)
         ax2.legend()
     ax2.set_xlabel("step")
     ax2.set_ylabel("teacher-forced value error (m)")
@@ -734,7 +735,9 @@ def train(
             plot_curves(out)
             result.update(v)
             if bar is not None:
-                bar.write(f"step {step}: val loss {v['val_loss']:.4f}, average F1 {v.get('avg_f1')}")
+                f1 = v.get("avg_f1")
+                figures = f", average F1 {f1:.3f}" if f1 is not None else ""
+                bar.write(f"step {step}: val loss {v['val_loss']:.4f}{figures}")
         if step % recipe.ckpt_every == 0 or step == end:
             checkpoint()
         _barrier(d)
@@ -808,10 +811,9 @@ def _loss_sum(
 def _next_tokens(net: torch.nn.Module, b: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Teacher forcing on a batch: the [B, T-1, V] logits, the target tokens and their slots, and
     the mask of real (not padding) target positions."""
-    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
-    target, slots = b.tokens[:, 1:], b.slots[:, 1:]
-    valid = torch.arange(target.shape[1], device=target.device)[None, :] < (b.lengths[:, None] - 1)
-    return logits, target, slots, valid
+    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])  # through DDP's forward, not model.loss
+    target, valid = next_token_targets(b.tokens, b.lengths)
+    return logits, target, b.slots[:, 1:], valid
 
 
 def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import re
 import time
 from pathlib import Path
 
@@ -240,6 +241,31 @@ def test_shipped_model_matches_its_declared_language():
     )
     assert vocabulary_tables(lang.tokenizer(meta["profile"])) == meta["vocabulary"]
     assert meta["config"]["d_model"] > 0 and meta["step"] > 0
+
+
+def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
+    # The model card's rerun: each stage's config file loads, and the last stage (small.toml) trains
+    # the architecture and the target order of the shipped weights.
+    import importlib.resources
+
+    from sslang.neural.model import PRESETS
+    from sslang.neural.train import recipe_from
+
+    path = _shipped()
+    shipped = importlib.resources.files("sslang.neural") / "shipped"
+    stages = {name: recipe_from(str(shipped / f"{name}.toml")) for name in ("rooms", "ase", "small")}
+    meta = read_metadata(path)
+    last = stages["small"]
+    assert PRESETS[last.model].as_dict() == meta["config"]
+    assert last.order == meta["train_args"]["order"] and last.distance_loss == meta["train_args"]["distance_loss"]
+    assert last.steps == meta["step"] == meta["train_args"]["steps"]
+
+
+def test_model_info_prints_the_shipped_figures_rounded():
+    res = run("model", "info", _shipped())
+    assert res.exit_code == 0, res.output
+    line = next(x for x in res.output.splitlines() if x.startswith("validation"))
+    assert re.fullmatch(r"validation   step \d+: loss \d\.\d{4}, average F1 \d\.\d{3}", line), line
 
 
 def test_shipped_model_predicts_a_valid_scene_fast(tmp_path):

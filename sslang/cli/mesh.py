@@ -174,7 +174,7 @@ def compile_command(
 @click.option(
     "--compare",
     type=click.Path(exists=True, dir_okay=False),
-    help="Overlay a second scene (FILE in blue as ground truth, this one in red).",
+    help="Overlay a second scene in red (e.g. a prediction) over FILE in blue (e.g. its ground truth).",
 )
 @click.option("--title", help="Title (default: the file name).")
 @click.option("--force", is_flag=True, help="Overwrite an existing picture.")

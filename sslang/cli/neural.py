@@ -120,7 +120,9 @@ def info_command(checkpoint: str, as_json: bool) -> None:
     val = meta.get("validation") or {}
     if val:
         loss = val.get("val_loss", float("nan"))
-        lines.append(f"validation   step {val.get('step')}: loss {loss:.4f}, average F1 {val.get('avg_f1')}")
+        f1 = val.get("avg_f1")
+        f1_text = f"{f1:.3f}" if isinstance(f1, (int, float)) else "not decoded"
+        lines.append(f"validation   step {val.get('step')}: loss {loss:.4f}, average F1 {f1_text}")
         for cls, f in (val.get("f1") or {}).items():
             figures = [f"F1@{k} {f[k]:.3f}" for k in ("5cm", "10cm", "20cm") if k in f]
             lines.append(f"  {cls:<10} " + ", ".join(figures) + (f", average F1 {f['avg']:.3f}" if "avg" in f else ""))
