@@ -76,25 +76,37 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         return time.perf_counter() - t0, p.tokens
 
     @torch.no_grad()
-    def release(folder: Path) -> tuple[float, np.ndarray]:
+    def release(folder: Path) -> tuple[float, np.ndarray, float, float, float]:
         t0 = time.perf_counter()
         pts, _ = load_cloud(Source(folder.name, folder, "folder"), reach)
         v = pred.voxelize(pts)
         memory, mask = model.encode(voxel_batch([v]))
+        common = time.perf_counter() - t0
         step = model.step_function(memory, mask, use_cache=False)
         length = min(cap or model.config.max_length, model.config.max_length, auto.max_length)
+        t1 = time.perf_counter()
         dec = decode(step, auto, 1, max_length=length, sampling=GREEDY, skip_forced=False, origin=[tuple(v.origin)])
+        release_decode = time.perf_counter() - t1
         scene = auto.tokenizer.detokenize(dec.tokens[0], tuple(v.origin))
         (out_dir / f"{folder.name}.release.txt").write_text(scene_text(scene, dec.entity_logprobs[0]))
-        return time.perf_counter() - t0, dec.tokens[0]
+        total = time.perf_counter() - t0
+        # sslang's decode alone, on the same encoding, off the release's clock
+        t1 = time.perf_counter()
+        step = model.step_function(memory, mask, use_cache=True)
+        decode(step, auto, 1, max_length=length, sampling=GREEDY, skip_forced=True, origin=[tuple(v.origin)])
+        return total, dec.tokens[0], common, release_decode, time.perf_counter() - t1
 
     ours(folders[0])  # warm-up (tables, allocator)
     t_ours, t_rel, same, lengths = [], [], 0, []
+    common, dec_rel, dec_ours = [], [], []
     for f in folders:
         a, ta = ours(f)
-        b, tb = release(f)
+        b, tb, c, dr, do = release(f)
         t_ours.append(a)
         t_rel.append(b)
+        common.append(c)
+        dec_rel.append(dr)
+        dec_ours.append(do)
         lengths.append(len(ta))
         same += int(np.array_equal(ta, tb))
     mo, mr = float(np.mean(t_ours)), float(np.mean(t_rel))
@@ -111,21 +123,6 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 
     # Where the time goes: reading, voxelizing and encoding are the same in both loops, so the end-to-end
     # ratio can never exceed (common + release decode) / common, however fast the decode is.
-    common, dec_ours, dec_rel = [], [], []
-    for f in folders:
-        t0 = time.perf_counter()
-        pts, _ = load_cloud(Source(f.name, f, "folder"), reach)
-        v = pred.voxelize(pts)
-        with torch.no_grad():
-            memory, mask = model.encode(voxel_batch([v]))
-        common.append(time.perf_counter() - t0)
-        length = min(cap or model.config.max_length, model.config.max_length, auto.max_length)
-        for use_cache, into in ((True, dec_ours), (False, dec_rel)):
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                step = model.step_function(memory, mask, use_cache=use_cache)
-                decode(step, auto, 1, max_length=length, skip_forced=use_cache, origin=[tuple(v.origin)])
-            into.append(time.perf_counter() - t0)
     mc, mdo, mdr = (float(np.mean(x)) for x in (common, dec_ours, dec_rel))
     rows.append(
         {
