@@ -7,7 +7,9 @@ Rows (see benchmarks/run.py):
   model called for every token). Both run under the same mask and give the same tokens (checked);
 - the decode alone, both ways, and the time common to both (read, voxelize, encode), which bounds
   the end-to-end ratio;
-- decode throughput at batch 8 (scenes/s, 8 scenes), against the same scenes one at a time;
+- decode throughput at batch 8 (scenes/s, 24 scenes) with continuous batching (a finished scene's
+  row takes the next scene), against the same scenes one at a time, and against fixed batches of 8
+  (each decoding until its longest scene ends, as ``sslang predict`` did before);
 - the mask's share of a decode step, measured directly: the steps of the decoded scenes replayed,
   once through the model alone (cached steps) and once through the automaton alone (apply + advance).
 
@@ -57,7 +59,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     threads = int(os.environ.get("OMP_NUM_THREADS", "1"))
     torch.set_num_threads(threads)
     n = 2 if quick else 4
-    many = _scenes(4 if quick else 8)  # the batch-8 throughput needs 8 scenes
+    many = _scenes(4 if quick else 24)  # batch 8 on 24 scenes: rows are refilled twice
     folders = many[:n]
     path = _model_path()
     pred = Predictor.from_checkpoint(path)
@@ -138,19 +140,41 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 
     clouds = [load_cloud(Source(f.name, f, "folder"), reach)[0] for f in many]
     t0 = time.perf_counter()
-    pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=1)
+    singles = pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=1)
     one = len(clouds) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
-    pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=8)
+    stream = pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=8)  # continuous batching
     eight = len(clouds) / (time.perf_counter() - t0)
+    # Fixed batches of 8, as predict did before continuous batching: each batch decodes until its
+    # longest scene ends (finished scenes leave the model's batch, but nothing takes their rows).
+    t0 = time.perf_counter()
+    fixed: list[np.ndarray] = []
+    for a in range(0, len(clouds), 8):
+        vs = [pred.voxelize(c) for c in clouds[a : a + 8]]
+        dec = model.generate(voxel_batch(vs), auto, max_length=cap, origins=[v.origin for v in vs])
+        fixed.extend(dec.tokens)
+    chunked = len(clouds) / (time.perf_counter() - t0)
+    same = sum(np.array_equal(a.tokens, b.tokens) for a, b in zip(singles, stream, strict=True))
+    same_fixed = sum(np.array_equal(a.tokens, b) for a, b in zip(singles, fixed, strict=True))
+    lengths = [len(p.tokens) for p in singles]
     rows.append(
         {
-            "benchmark": "predict throughput, batch 8",
+            "benchmark": "predict throughput, batch 8 (continuous)",
+            "metric": f"scenes/s (decode, {len(clouds)} scenes of {min(lengths)}-{max(lengths)} tokens)",
+            "value": eight,
+            "unit": "scenes/s",
+            "baseline": f"batch 1: {one:.3g} scenes/s; same tokens {same}/{len(clouds)}",
+            "ratio": eight / one,
+        }
+    )
+    rows.append(
+        {
+            "benchmark": "continuous batching, batch 8",
             "metric": f"scenes/s (decode, {len(clouds)} scenes)",
             "value": eight,
             "unit": "scenes/s",
-            "baseline": f"batch 1: {one:.3g} scenes/s",
-            "ratio": eight / one,
+            "baseline": f"fixed batches of 8: {chunked:.3g} scenes/s; same tokens {same_fixed}/{len(clouds)}",
+            "ratio": eight / chunked,
         }
     )
 

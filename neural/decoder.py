@@ -6,6 +6,8 @@ Layers: causal self-attention, cross-attention to the encoder tokens (with their
 an MLP. One module, two modes: :meth:`Decoder.forward` runs a whole sequence (training), and
 :meth:`Decoder.step` runs only new positions against a :class:`KVCache` (generation): self-attention
 keys and values are appended each step, cross-attention keys and values are computed once per scene.
+:meth:`Decoder.step_rows` with a :class:`RowCache` is continuous batching: every row its own scene,
+at its own position, and a finished row restarts with the next scene (:meth:`Decoder.admit`).
 
 >>> import torch
 >>> dec = Decoder(vocab_size=20, n_slots=6, d_model=16, n_layers=2, n_heads=2, max_length=32).eval()
@@ -27,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["Decoder", "DecoderLayer", "KVCache"]
+__all__ = ["Decoder", "DecoderLayer", "KVCache", "RowCache", "attention_mask"]
 
 
 class _Attention(nn.Module):
@@ -58,28 +60,30 @@ class _Attention(nn.Module):
         k, v = self.kv(memory).chunk(2, dim=-1)
         return self._heads(k), self._heads(v)
 
-    def self_attend(
-        self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    def self_attend(self, x: torch.Tensor, cache: KVCache | RowCache | None = None, layer: int = 0) -> torch.Tensor:
         q, k, v = (self._heads(z) for z in self.qkv(x).chunk(3, dim=-1))
         n = q.shape[2]
-        if past is not None and past[0].shape[2]:
-            k = torch.cat([past[0], k], dim=2)
-            v = torch.cat([past[1], v], dim=2)
+        mask = None
+        if cache is not None:
+            k, v, mask = cache.append(layer, k, v)
         p = k.shape[2] - n  # positions already seen
-        if n == 1:
+        if mask is not None:  # rows at different positions (RowCache)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        elif n == 1:
             y = F.scaled_dot_product_attention(q, k, v)
         elif p == 0:
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True)
         else:
             allowed = torch.arange(p + n, device=x.device)[None, :] <= (p + torch.arange(n, device=x.device))[:, None]
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
-        return self._merge(y), (k, v)
-
-    def cross_attend(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
-        q = self._heads(self.q(x))
-        y = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask[:, None, None, :])
         return self._merge(y)
+
+    def cross_attend(
+        self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``mask``: [B, 1, 1, M] (True: a real memory token), or None when none is padding."""
+        q = self._heads(self.q(x))
+        return self._merge(F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask))
 
 
 class DecoderLayer(nn.Module):
@@ -99,14 +103,25 @@ class DecoderLayer(nn.Module):
         self,
         x: torch.Tensor,
         memory_kv: tuple[torch.Tensor, torch.Tensor],
-        memory_mask: torch.Tensor,
-        past: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        y, kv = self.self_attn.self_attend(self.norm1(x), past)
-        x = x + self.dropout(y)
+        memory_mask: torch.Tensor | None,
+        cache: KVCache | RowCache | None = None,
+        layer: int = 0,
+    ) -> torch.Tensor:
+        """``memory_mask``: [B, 1, 1, M] or None (see :func:`attention_mask`); with ``cache``, this
+        layer's (number ``layer``) self-attention keys and values are appended to it."""
+        x = x + self.dropout(self.self_attn.self_attend(self.norm1(x), cache, layer))
         x = x + self.dropout(self.cross_attn.cross_attend(self.norm2(x), memory_kv, memory_mask))
-        x = x + self.dropout(self.mlp(self.norm3(x)))
-        return x, kv
+        return x + self.dropout(self.mlp(self.norm3(x)))
+
+
+def attention_mask(memory_mask: torch.Tensor) -> torch.Tensor | None:
+    """[B, M] padding mask (True: real) → the [B, 1, 1, M] mask of ``scaled_dot_product_attention``,
+    or None when nothing is padding: one scene, or scenes of one size; a mask costs time per call.
+
+    >>> attention_mask(torch.ones(2, 3, dtype=torch.bool)) is None, attention_mask(torch.tensor([[True, False]])).shape
+    (True, torch.Size([1, 1, 1, 2]))
+    """
+    return None if bool(memory_mask.all()) else memory_mask[:, None, None, :]
 
 
 @dataclass
@@ -114,18 +129,47 @@ class KVCache:
     """What :meth:`Decoder.step` keeps between calls: per layer, the self-attention K/V of every
     position seen so far and the cross-attention K/V of the scene's memory.
 
+    The self-attention K/V live in buffers that grow by doubling, written in place (a step copies
+    only its new positions, not the whole history); :attr:`self_kv` are views of the positions seen.
     ``memory_rows`` [B] says which scene's memory each row attends to; :meth:`reorder` (beam search)
     moves the memory K/V only when a row changes scene, which beams never do.
     """
 
     memory_kv: list[tuple[torch.Tensor, torch.Tensor]]
     memory_mask: torch.Tensor
-    self_kv: list[tuple[torch.Tensor, torch.Tensor] | None]
+    buffers: list[tuple[torch.Tensor, torch.Tensor] | None]
     length: int = 0
     memory_rows: torch.Tensor | None = None
 
+    def __post_init__(self) -> None:
+        self.attn_mask = attention_mask(self.memory_mask)
+
+    @property
+    def self_kv(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+        """Per layer, the [B, H, length, e] keys and values of the positions seen (views), or None."""
+        n = self.length
+        return [None if b is None else (b[0][:, :, :n], b[1][:, :, :n]) for b in self.buffers]
+
+    def append(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
+        """Write the [B, H, n, e] keys and values of positions ``length`` .. ``length + n - 1`` of
+        ``layer``; returns those of every position up to them, and no mask: the usual causal one
+        (``length`` moves on in :meth:`Decoder.step`, after the last layer)."""
+        a, n = self.length, k.shape[2]
+        buf = self.buffers[layer]
+        if buf is None or a + n > buf[0].shape[2]:
+            cap = max(64, 2 * (a + n))
+            grown = tuple(z.new_empty((*z.shape[:2], cap, z.shape[3])) for z in (k, v))
+            if buf is not None:
+                for g, old in zip(grown, buf, strict=True):
+                    g[:, :, :a] = old[:, :, :a]
+            buf = self.buffers[layer] = grown  # type: ignore[assignment]
+        buf[0][:, :, a : a + n] = k
+        buf[1][:, :, a : a + n] = v
+        return buf[0][:, :, : a + n], buf[1][:, :, : a + n], None
+
     def reorder(self, parents: torch.Tensor) -> KVCache:
-        """Row ``b`` becomes the old row ``parents[b]`` (beam search keeps the best extensions); in place.
+        """Row ``b`` becomes the old row ``parents[b]`` (beam search keeps the best extensions; fewer
+        rows drop the rest, as compaction does); in place.
 
         >>> dec = Decoder(vocab_size=20, n_slots=6, d_model=16, n_layers=1, n_heads=2, max_length=8).eval()
         >>> mem = torch.randn(1, 3, 16).repeat(2, 1, 1)
@@ -136,7 +180,12 @@ class KVCache:
         True
         """
         parents = parents.to(self.memory_mask.device)
-        self.self_kv = [None if kv is None else (kv[0][parents], kv[1][parents]) for kv in self.self_kv]
+        n = self.length
+        # Only the positions seen are copied; the buffers keep their capacity.
+        self.buffers = [
+            None if b is None else tuple(_regrow(z, parents, n) for z in b)  # type: ignore[misc]
+            for b in self.buffers
+        ]
         rows = self.memory_rows
         if rows is None:
             rows = torch.arange(len(self.memory_mask), device=parents.device)
@@ -144,8 +193,105 @@ class KVCache:
         if not torch.equal(moved, rows):
             self.memory_kv = [(k[parents], v[parents]) for k, v in self.memory_kv]
             self.memory_mask = self.memory_mask[parents]
+            self.attn_mask = attention_mask(self.memory_mask)
         self.memory_rows = moved
         return self
+
+
+def _regrow(buf: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
+    out = buf.new_empty((len(rows), *buf.shape[1:]))
+    out[:, :, :n] = buf[rows, :, :n]
+    return out
+
+
+class RowCache:
+    """A cache for continuous batching: each row holds its own sequence, at its own position.
+
+    A row is (re)started with :meth:`Decoder.admit` (its scene's memory K/V, computed once, and
+    length 0) while the others go on; :meth:`Decoder.step_rows` then runs one new position in every
+    row, each at its own ``lengths[b]``, with a padding mask over the self-attention history and
+    over the memories (padded to the longest admitted). :meth:`keep` drops finished rows.
+
+    >>> dec = Decoder(vocab_size=20, n_slots=6, d_model=16, n_layers=1, n_heads=2, max_length=16).eval()
+    >>> cache = dec.new_row_cache(2)
+    >>> dec.admit(cache, 0, torch.randn(3, 16)); dec.admit(cache, 1, torch.randn(5, 16))
+    >>> dec.step_rows(torch.tensor([1, 1]), torch.tensor([0, 0]), cache).shape, cache.lengths.tolist()
+    (torch.Size([2, 20]), [1, 1])
+    >>> dec.admit(cache, 0, torch.randn(4, 16)); cache.lengths.tolist()   # a new scene in row 0
+    [0, 1]
+    """
+
+    def __init__(self, n_layers: int, rows: int, heads: int, head_dim: int, device: torch.device, dtype: torch.dtype):
+        self.n_layers, self.heads, self.head_dim = n_layers, heads, head_dim
+        z = torch.zeros((rows, heads, 0, head_dim), device=device, dtype=dtype)
+        self.memory_k = [z] * n_layers
+        self.memory_v = [z] * n_layers
+        self.memory_mask = torch.zeros((rows, 0), dtype=torch.bool, device=device)
+        self.k = [z] * n_layers
+        self.v = [z] * n_layers
+        self.lengths = torch.zeros(rows, dtype=torch.int64, device=device)
+        self._rows = torch.arange(rows, device=device)
+        self._step_mask: torch.Tensor | None = None
+        self.attn_mask: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.lengths)
+
+    def set_memory(self, row: int, kv: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Row ``row`` attends to these per-layer [H, M, e] memory keys and values from now on."""
+        m = kv[0][0].shape[1]
+        width = self.memory_mask.shape[1]
+        if m > width:  # pad every row's memory to the new widest (padding is masked out)
+            grow = m - width
+            pad = lambda z: F.pad(z, (0, 0, 0, grow))  # noqa: E731
+            self.memory_k = [pad(z) for z in self.memory_k]
+            self.memory_v = [pad(z) for z in self.memory_v]
+            self.memory_mask = F.pad(self.memory_mask, (0, grow), value=False)
+        for i, (k, v) in enumerate(kv):
+            self.memory_k[i][row, :, :m] = k
+            self.memory_v[i][row, :, :m] = v
+        self.memory_mask[row] = False
+        self.memory_mask[row, :m] = True
+        self.attn_mask = attention_mask(self.memory_mask)
+        self.lengths[row] = 0
+
+    def append(
+        self, layer: int, k: torch.Tensor, v: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Write each row's [B, H, 1, e] key and value at its own position; returns every row's
+        history up to the longest, and the mask of the positions each row has (None: all of them)."""
+        if k.shape[2] != 1:
+            raise ValueError(f"a RowCache takes one position a step, got {k.shape[2]}")
+        need = int(self._max_length) + 1
+        if need > self.k[layer].shape[2]:
+            cap = max(64, 2 * need)
+            grow = lambda z: F.pad(z, (0, 0, 0, cap - z.shape[2]))  # noqa: E731
+            self.k[layer], self.v[layer] = grow(self.k[layer]), grow(self.v[layer])
+        self.k[layer][self._rows, :, self.lengths] = k[:, :, 0]
+        self.v[layer][self._rows, :, self.lengths] = v[:, :, 0]
+        return self.k[layer][:, :, :need], self.v[layer][:, :, :need], self._step_mask
+
+    def begin_step(self) -> None:
+        """Before the layers of a step: the longest history, and the mask of each row's positions."""
+        lengths = self.lengths
+        self._max_length = int(lengths.max()) if len(lengths) else 0
+        if len(lengths) and self._max_length == int(lengths.min()):
+            self._step_mask = None  # every row at one position: nothing to mask (a mask costs time)
+            return
+        pos = torch.arange(self._max_length + 1, device=lengths.device)
+        self._step_mask = (pos[None, :] <= lengths[:, None])[:, None, None, :]
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Only ``rows`` go on, in this order (finished rows leave the batch)."""
+        rows = torch.as_tensor(rows, dtype=torch.int64, device=self.lengths.device)
+        self.memory_k = [z[rows] for z in self.memory_k]
+        self.memory_v = [z[rows] for z in self.memory_v]
+        self.memory_mask = self.memory_mask[rows]
+        self.attn_mask = attention_mask(self.memory_mask)
+        self.k = [z[rows] for z in self.k]
+        self.v = [z[rows] for z in self.v]
+        self.lengths = self.lengths[rows]
+        self._rows = torch.arange(len(rows), device=self.lengths.device)
 
 
 class Decoder(nn.Module):
@@ -196,8 +342,9 @@ class Decoder(nn.Module):
     ) -> torch.Tensor:
         """Teacher forcing: [B, T] tokens and slots → [B, T, V] logits of each next token."""
         x = self._embed(tokens, slots, 0)
+        mask = attention_mask(memory_mask)
         for layer in self.layers:
-            x, _ = layer(x, layer.cross_attn.memory_kv(memory), memory_mask)
+            x = layer(x, layer.cross_attn.memory_kv(memory), mask)
         return self.head(self.norm(x))
 
     def new_cache(
@@ -214,6 +361,32 @@ class Decoder(nn.Module):
         appends their keys and values to ``cache`` and returns their [B, n, V] logits."""
         x = self._embed(tokens, slots, cache.length)
         for i, layer in enumerate(self.layers):
-            x, cache.self_kv[i] = layer(x, cache.memory_kv[i], cache.memory_mask, cache.self_kv[i])
+            x = layer(x, cache.memory_kv[i], cache.attn_mask, cache, i)
         cache.length += tokens.shape[1]
         return self.head(self.norm(x))
+
+    def new_row_cache(self, rows: int) -> RowCache:
+        """An empty :class:`RowCache` of ``rows`` rows (continuous batching); start each with :meth:`admit`."""
+        w = self.token_embedding.weight
+        att = self.layers[0].self_attn
+        return RowCache(len(self.layers), rows, att.n_heads, w.shape[1] // att.n_heads, w.device, w.dtype)
+
+    def admit(self, cache: RowCache, row: int, memory: torch.Tensor) -> None:
+        """Start a new sequence in ``row`` of ``cache``, attending to ``memory`` [M, d] (one scene's
+        encoder tokens, no padding); the other rows are untouched."""
+        kv = [(k[0], v[0]) for k, v in self.memory_kv(memory[None])]
+        cache.set_memory(row, kv)
+
+    def step_rows(self, tokens: torch.Tensor, slots: torch.Tensor, cache: RowCache) -> torch.Tensor:
+        """One new position in every row of ``cache`` ([B] tokens and slots), each at its own
+        ``cache.lengths[b]``; returns the [B, V] logits of each row's next token."""
+        pos = cache.lengths
+        if len(pos) and int(pos.max()) >= self.max_length:
+            raise ValueError(f"{int(pos.max()) + 1} positions; this decoder has {self.max_length}")
+        x = self.token_embedding(tokens) + self.position_embedding(pos) + self.slot_embedding(slots)
+        x = x[:, None]
+        cache.begin_step()
+        for i, layer in enumerate(self.layers):
+            x = layer(x, (cache.memory_k[i], cache.memory_v[i]), cache.attn_mask, cache, i)
+        cache.lengths += 1
+        return self.head(self.norm(x[:, 0]))

@@ -30,7 +30,7 @@ comes with its log-probability (a confidence for ranking detections, e.g. for AP
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from sslang.automaton import build_automaton
-from sslang.decoding import GREEDY, Sampling
+from sslang.decoding import GREEDY, Sampling, StreamItem, decode_stream
 from sslang.errors import SslangError
 from sslang.language import Language
 from sslang.scene import Scene
@@ -144,7 +144,8 @@ class Predictor:
         walls; one for every cloud or one per cloud, None for none) is completed: its entities come
         first in the result (``prefix_entities`` of them), in the model's :attr:`target_order`.
         ``beam`` > 1 is beam search (greedy only). ``samples`` > 1 draws that many sequences per
-        cloud (one encoding) and keeps the one of the highest mean token log-probability.
+        cloud (one encoding) and keeps the one of the highest mean token log-probability. Otherwise,
+        with more than one cloud, the batch is continuous (:meth:`predict_stream`).
         """
         if samples < 1:
             raise SslangError(f"samples must be >= 1, got {samples}")
@@ -153,6 +154,13 @@ class Predictor:
             prefixes = [prefix] * len(points_list) if isinstance(prefix, Scene) else list(prefix)
             if len(prefixes) != len(points_list):
                 raise SslangError(f"{len(prefixes)} prefixes for {len(points_list)} point clouds")
+        if beam == 1 and samples == 1 and batch_size > 1 and len(points_list) > 1:
+            items = zip(points_list, prefixes or [None] * len(points_list), strict=True)
+            done = dict(
+                self.predict_stream(items, sampling=sampling, max_tokens=max_tokens, seed=seed, batch_size=batch_size)
+            )
+            return [done[k] for k in range(len(points_list))]
+        if prefixes is not None:
             prefixes = [None if q is None else self.in_target_order(q) for q in prefixes]
         out: list[Prediction] = []
         for a in range(0, len(points_list), batch_size):
@@ -189,3 +197,69 @@ class Predictor:
                         )
             out.extend(p for p in best if p is not None)
         return out
+
+    @torch.no_grad()
+    def predict_stream(
+        self,
+        items: Iterable[np.ndarray | tuple[np.ndarray, Scene | None]],
+        *,
+        sampling: Sampling = GREEDY,
+        max_tokens: int | None = None,
+        seed: int = 0,
+        batch_size: int = 8,
+    ) -> Iterator[tuple[int, Prediction]]:
+        """Decode a stream of clouds (each an (N, 3) array, or (cloud, prefix Scene or None)) with
+        continuous batching: ``batch_size`` scenes decode together, and the moment one ends the next
+        cloud is drawn from ``items``, voxelized, encoded and started in its row
+        (:func:`sslang.decoding.decode_stream`). Yields ``(k, prediction)`` for the ``k``-th cloud
+        as each ends, not in input order; a sample depends only on ``seed + k``.
+
+        >>> from sslang import load_language
+        >>> from sslang.neural.model import build_model
+        >>> lang = load_language()
+        >>> predictor = Predictor(build_model("tiny", lang.tokenizer("native")), lang)  # untrained
+        >>> rng = np.random.default_rng(0)
+        >>> clouds = (rng.uniform(0, 3 + k, size=(300, 3)) for k in range(3))  # loaded lazily
+        >>> sorted(k for k, _ in predictor.predict_stream(clouds, max_tokens=40, batch_size=2))
+        [0, 1, 2]
+        """
+        if batch_size <= 1:  # one row: decode's loop, whose forced tokens skip the model
+            for k, item in enumerate(items):
+                points, prefix = item if isinstance(item, tuple) else (item, None)
+                [p] = self.predict(
+                    [points], sampling=sampling, max_tokens=max_tokens, seed=seed + k, batch_size=1, prefix=[prefix]
+                )
+                yield k, p
+            return
+        cap = self.model.config.max_length if max_tokens is None else max_tokens
+        cap = min(int(cap), self.model.config.max_length, self.automaton.max_length)
+        voxels: dict[int, Voxels] = {}  # of the scenes in flight only: a long stream holds no more
+
+        def stream() -> Iterator[StreamItem]:
+            for k, item in enumerate(items):
+                points, prefix = item if isinstance(item, tuple) else (item, None)
+                v = voxels[k] = self.voxelize(points)
+                yield StreamItem(
+                    payload=voxel_batch([v]).to(self.device),
+                    origin=tuple(float(x) for x in v.origin),
+                    prefix=None if prefix is None else self.in_target_order(prefix),
+                    seed=seed + k,
+                )
+
+        rows = self.model.row_model(max(1, batch_size))
+        for k, dec in decode_stream(
+            rows, self.automaton, stream(), max(1, batch_size), max_length=cap, sampling=sampling, device=self.device
+        ):
+            v = voxels.pop(k)
+            yield (
+                k,
+                Prediction(
+                    dec.scenes[0],
+                    dec.entity_logprobs[0],
+                    dec.tokens[0],
+                    dec.token_logprobs[0],
+                    v.origin.copy(),
+                    len(v),
+                    dec.prefix_entities[0],
+                ),
+            )

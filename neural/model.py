@@ -42,6 +42,7 @@ if TYPE_CHECKING:
 __all__ = [
     "PRESETS",
     "ModelConfig",
+    "RowDecoding",
     "SceneScriptModel",
     "VoxelBatch",
     "build_model",
@@ -218,6 +219,12 @@ class SceneScriptModel(nn.Module):
 
         return cached if use_cache else recompute
 
+    def row_model(self, rows: int) -> RowDecoding:
+        """The model as a :class:`~sslang.decoding.RowModel` on ``rows`` rows, for
+        :func:`sslang.decoding.decode_stream` (continuous batching): ``admit(row, voxels)`` encodes
+        one scene (a :class:`VoxelBatch` of one) and starts its sequence in ``row``."""
+        return RowDecoding(self, rows)
+
     @torch.no_grad()
     def generate(
         self,
@@ -268,6 +275,28 @@ class SceneScriptModel(nn.Module):
             beam=beam,
             compact=use_cache,
         )
+
+
+class RowDecoding:
+    """:meth:`SceneScriptModel.row_model`: rows of a :class:`~neural.decoder.RowCache`, each its own scene."""
+
+    def __init__(self, model: SceneScriptModel, rows: int):
+        self.model = model
+        self.cache = model.decoder.new_row_cache(rows)
+
+    @torch.no_grad()
+    def admit(self, row: int, voxels: VoxelBatch) -> None:
+        if voxels.batch_size != 1:
+            raise ValueError(f"admit takes one scene's voxels, got a batch of {voxels.batch_size}")
+        memory, mask = self.model.encode(voxels)
+        self.model.decoder.admit(self.cache, row, memory[0][mask[0]])
+
+    def keep(self, rows: torch.Tensor) -> None:
+        self.cache.keep(rows)
+
+    @torch.no_grad()
+    def step(self, tokens: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        return self.model.decoder.step_rows(tokens, slots, self.cache)
 
 
 def next_token_targets(tokens: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

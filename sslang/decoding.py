@@ -27,6 +27,8 @@ search, :func:`beam_search`). Its result has one log-probability per entity, a c
 For a loop of your own, the per-step API is :class:`~sslang.automaton.BatchState` (``start``,
 ``apply``, ``validate``, ``advance``, ``slots``, ``reset``, ``reorder``), :func:`choose` and
 :func:`filter_logits`; :class:`sslang.hf.SceneLogitsProcessor` adapts it to Hugging Face ``generate``.
+:func:`decode_stream` is continuous batching over a :class:`RowModel` (rows at their own positions):
+the moment a sequence ends, the next item starts in its row.
 
 >>> import torch
 >>> from sslang import load_language
@@ -49,9 +51,9 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -68,11 +70,14 @@ __all__ = [
     "GREEDY",
     "Decoded",
     "ReorderCache",
+    "RowModel",
     "Sampling",
     "StepFunction",
+    "StreamItem",
     "beam_search",
     "choose",
     "decode",
+    "decode_stream",
     "filter_logits",
 ]
 
@@ -396,6 +401,171 @@ def beam_search(
     return run.collect(t, rows=best)
 
 
+@dataclass(frozen=True)
+class StreamItem:
+    """One sequence for :func:`decode_stream`: ``payload`` is what the model needs to start it (passed
+    to :meth:`RowModel.admit`: say, the scene's voxels); ``origin`` and ``prefix`` are as in
+    :func:`decode`; ``seed`` seeds its sampling, so that a sample depends on it alone, not on the
+    batch or on which row the sequence ran in."""
+
+    payload: Any = None
+    origin: Sequence[float] | None = None
+    prefix: Prefix | None = None
+    seed: int = 0
+
+
+class RowModel(Protocol):
+    """A model for :func:`decode_stream` (continuous batching): rows each hold one sequence, at its own
+    position; the model keeps each row's history (a KV cache per row)."""
+
+    def admit(self, row: int, payload: Any) -> None:
+        """Start a new sequence in ``row`` (forget the old one): the next :meth:`step` gives it START."""
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Only ``rows`` (indices into the current rows) go on, in this order; the others are done."""
+
+    def step(self, tokens: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """The next token of every row ([B] tokens and slots) → [B, V] logits of the one after it."""
+
+
+def decode_stream(
+    model: RowModel,
+    automaton: Automaton,
+    items: Iterable[StreamItem],
+    rows: int,
+    *,
+    max_length: int | None = None,
+    sampling: Sampling = GREEDY,
+    device: Any = None,
+) -> Iterator[tuple[int, Decoded]]:
+    """Decode a stream of sequences, ``rows`` at a time, with continuous batching: the moment a
+    sequence ends, the next item starts in its row, so the batch stays full until the items run
+    out (then finished rows leave it). Yields ``(k, result)`` for the ``k``-th item as each one
+    ends (not in input order), ``result`` a :class:`Decoded` of one sequence.
+
+    Every step runs the model once, on one new token per row, and masks as :func:`decode` does;
+    items are drawn from ``items`` only when a row frees up (a generator can load them lazily).
+    ``max_length`` caps every sequence (default: the tokenizer's). Greedy results are those of
+    :func:`decode` for each sequence alone; a sample depends only on its item's ``seed``.
+
+    >>> import torch
+    >>> from sslang import load_language
+    >>> from sslang.automaton import build_automaton
+    >>> auto = build_automaton(load_language())
+    >>> class Scores:                       # a stand-in model: scores from the row's last token
+    ...     def admit(self, row, payload): pass
+    ...     def keep(self, rows): pass
+    ...     def step(self, tokens, slots):
+    ...         g = torch.Generator().manual_seed(int(tokens.sum()))
+    ...         return torch.randn(len(tokens), auto.vocab_size, generator=g)
+    >>> items = [StreamItem(seed=k) for k in range(5)]
+    >>> done = dict(decode_stream(Scores(), auto, items, 2, max_length=40, sampling=Sampling(top_p=0.9)))
+    >>> sorted(done), all(auto.accepts(d.tokens[0], 40) for d in done.values())
+    ([0, 1, 2, 3, 4], True)
+    """
+    import torch
+
+    if rows < 1:
+        raise ValueError(f"rows must be >= 1, got {rows}")
+    tok = automaton.tokenizer
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    width = int(automaton.max_length if max_length is None else max_length)
+    if not 2 <= width <= automaton.max_length:
+        raise ValueError(f"max_length must be in [2, {automaton.max_length}] (START and STOP), got {width}")
+    source = iter(enumerate(items))
+    batch = automaton.start(rows, width, backend="torch", device=dev)
+    # One scratch column past the cap: a finished row's (ignored) writes land there.
+    tokens = torch.full((rows, width + 1), tok.pad, dtype=torch.long, device=dev)
+    slots = torch.full((rows, width + 1), tok.pad_slot, dtype=torch.long, device=dev)
+    logprobs = torch.zeros((rows, width + 1), dtype=torch.float32, device=dev)
+    pre = torch.full((rows, width + 1), -1, dtype=torch.long, device=dev)
+    uniforms = torch.zeros((rows, width + 1), device=dev)
+    pos = torch.ones(rows, dtype=torch.long, device=dev)  # where each row writes its next token
+    live = torch.zeros(rows, dtype=torch.bool, device=dev)
+    index = [-1] * rows
+    prefix_length = [1] * rows
+    everyone = torch.arange(rows, device=dev)
+
+    def admit(r: int) -> bool:
+        got = next(source, None)
+        if got is None:
+            return False
+        k, item = got
+        origin = None if item.origin is None else tuple(float(v) for v in item.origin)
+        batch.reset([r], max_length=width, origin=origin)
+        for x, v in ((tokens, tok.pad), (slots, tok.pad_slot), (logprobs, 0), (pre, -1)):
+            x[r] = v
+        tokens[r, 0], slots[r, 0] = tok.start, tok.start_slot
+        prefix_length[r] = 1
+        if item.prefix is not None:
+            [p] = automaton.prefix_rows([item.prefix], 1, [origin], [width])
+            if p is not None:
+                pre[r, : len(p)] = torch.as_tensor(p, device=dev)
+                prefix_length[r] = len(p)
+        g = torch.Generator(device=dev).manual_seed(int(item.seed))
+        uniforms[r, 1:] = torch.rand(width, generator=g, device=dev)  # position t draws the t-th, as decode does
+        pos[r], live[r], index[r] = 1, True, k
+        model.admit(r, item.payload)
+        return True
+
+    started = 0
+    while started < rows and admit(started):
+        started += 1
+    open_rows = torch.arange(started, device=dev)  # the rows the model runs, in its order
+    if started < rows:
+        model.keep(open_rows)
+    buffer: Any = None
+    step = 0
+    while len(open_rows):
+        step += 1
+        at = pos.clamp(max=width).unsqueeze(1)
+        last = (pos - 1).clamp(min=0).unsqueeze(1)
+        part = model.step(tokens.gather(1, last).squeeze(1)[open_rows], slots.gather(1, last).squeeze(1)[open_rows])
+        if len(open_rows) == rows:
+            logits = part
+        else:  # rows that left the batch are forced to PAD anyway
+            logits = part.new_zeros((rows, part.shape[1])).index_copy_(0, open_rows, part)
+        if buffer is None or buffer.dtype != logits.dtype:
+            buffer = torch.empty_like(logits)
+        masked = batch.apply(logits, out=buffer)
+        forced = batch.forced()
+        p = pre.gather(1, at).squeeze(1)
+        forced = forced.where(p < 0, p)
+        chosen = choose(masked, sampling, uniforms.gather(1, at).squeeze(1))
+        lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
+        free = (forced < 0) & live
+        if not bool((torch.isfinite(lp) | ~free).all()):
+            _raise_bad(batch, masked, free, step)
+        nxt = torch.where(free, chosen, forced).where(live, tok.pad)  # rows without a sequence: PAD
+        where = pos.clamp(max=width)
+        tokens[everyone, where] = nxt
+        logprobs[everyone, where] = torch.where(free, lp, 0.0)
+        batch.advance(nxt)
+        slots[everyone, where] = batch.slots
+        pos += live.long()
+        ended = torch.nonzero(batch.finished & live).squeeze(1).tolist()
+        if not ended:
+            continue
+        # Copies (indexing copies), taken before admit() reuses the rows.
+        idx = torch.as_tensor(ended, device=dev)
+        host = [x[idx, :width].cpu().numpy() for x in (tokens, slots, logprobs)]
+        origins = batch.origins
+        gone = []
+        for j, r in enumerate(ended):
+            n = int(pos[r]) - 1
+            out = Decoded([], [], [], [], [], n, n, np.zeros(1), [], [])
+            _add_row(out, automaton, host[0][j], host[1][j], host[2][j], origins[r], prefix_length[r])
+            live[r] = False
+            k = index[r]
+            if not admit(r):
+                gone.append(r)
+            yield k, out
+        if gone:
+            keep = torch.nonzero(~torch.isin(open_rows, torch.as_tensor(gone, device=dev))).squeeze(1)
+            model.keep(keep)
+            open_rows = open_rows[keep]
+
+
 class _Run:
     """The arrays of one decode: the batch state, token / slot / log-probability histories, prefixes."""
 
@@ -473,30 +643,40 @@ class _Run:
         return forced.where(p < 0, p)
 
     def collect(self, steps: int, rows: np.ndarray | None = None) -> Decoded:
-        tok = self.automaton.tokenizer
         tokens, slots, logprobs = (x.cpu().numpy() for x in (self.tokens, self.slots, self.logprobs))
         origins = self.batch.origins
         pick = np.arange(len(tokens)) if rows is None else rows
         out = Decoded([], [], [], [], [], self.calls, steps, np.zeros(len(pick)), [], [])
-        for k, i in enumerate(pick):
-            row, srow, lrow = tokens[i], slots[i], logprobs[i]
-            stops = np.flatnonzero(row == tok.stop)
-            end = int(stops[0]) if stops.size else len(row) - 1
-            seq, sl, lp = row[: end + 1], srow[: end + 1], lrow[: end + 1]
-            # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
-            starts = np.flatnonzero(sl == tok.part_slot)
-            bounds = np.append(starts, end)
-            out.entity_logprobs.append(
-                np.array([lp[a:b].sum() for a, b in itertools.pairwise(bounds)], dtype=np.float64)
-            )
-            out.tokens.append(seq)
-            out.slots.append(sl)
-            out.token_logprobs.append(lp)
-            out.logprob[k] = float(lp.astype(np.float64).sum())
-            out.prefix_entities.append(int((starts < self.prefix_lengths[i]).sum()))
-            out.origins.append(origins[i])
-            out.scenes.append(tok.detokenize(seq, origins[i]))
+        for i in pick:
+            _add_row(out, self.automaton, tokens[i], slots[i], logprobs[i], origins[i], int(self.prefix_lengths[i]))
         return out
+
+
+def _add_row(
+    out: Decoded,
+    automaton: Automaton,
+    row: np.ndarray,
+    srow: np.ndarray,
+    lrow: np.ndarray,
+    origin: tuple[float, ...] | None,
+    prefix_length: int,
+) -> None:
+    """Append one decoded row (tokens, slots, log-probabilities from START on) to ``out``."""
+    tok = automaton.tokenizer
+    stops = np.flatnonzero(row == tok.stop)
+    end = int(stops[0]) if stops.size else len(row) - 1
+    seq, sl, lp = row[: end + 1], srow[: end + 1], lrow[: end + 1]
+    # An entity runs from its PART (slot part_slot; PART's id may also be a value elsewhere) to the next.
+    starts = np.flatnonzero(sl == tok.part_slot)
+    bounds = np.append(starts, end)
+    out.entity_logprobs.append(np.array([lp[a:b].sum() for a, b in itertools.pairwise(bounds)], dtype=np.float64))
+    out.tokens.append(seq)
+    out.slots.append(sl)
+    out.token_logprobs.append(lp)
+    out.logprob[len(out.tokens) - 1] = float(lp.astype(np.float64).sum())
+    out.prefix_entities.append(int((starts < prefix_length).sum()))
+    out.origins.append(origin)
+    out.scenes.append(tok.detokenize(seq, origin))
 
 
 def _raise_bad(batch: BatchState, masked: Any, free: Any, t: int) -> None:

@@ -18,8 +18,9 @@ to each token embedding, and it is the state of the decoding automaton.
     Bit-exact with Meta's released SceneScript tokenizer: PAD 0, START 1,
     PART 2, STOP 3, commands 7… (make_wall 7, make_door 8, make_window 9,
     make_bbox 10, extensions next), values ``bin + 6``; ``id`` and ``*_id``
-    keys are not tokenized; 640 truncating bins over the released ranges,
-    decoded at the lower bin edge; coordinates shifted by an origin (the point
+    keys are not tokenized; 640 truncating bins over the released ranges
+    (toward zero, as the release's ``int()``: a value less than one bin below
+    a range's start is bin 0), decoded at the lower bin edge; coordinates shifted by an origin (the point
     cloud's minimum corner) in float32 as the release's tensors do; the release's
     type sequence (42 types, PART/STOP swapped relative to the values; extension
     types are appended after NUM); entities sorted as its training targets are
@@ -699,7 +700,10 @@ class AseTokenizer(Tokenizer):
                 q = (shifted - np.float32(lo)) / np.float32(hi - lo) * np.float32(self.num_bins)
             else:
                 q = (x - lo) / (hi - lo) * self.num_bins
-            if not (x >= lo and 0 <= q < self.num_bins):  # (nan and ±inf included)
+            # The release's int() truncates toward zero: a value less than one bin below lo is bin 0
+            # (real walls can sit a little outside their cloud's minimum corner); one further below
+            # would be a negative bin there, silently garbage, so it is an error here.
+            if not (-1 < q < self.num_bins):  # (nan and ±inf included)
                 raise _range_error(
                     e,
                     f.key,

@@ -351,3 +351,101 @@ def test_filter_logits_matches_choose() -> None:
         for _ in range(5):
             pick = choose(z, s, torch.rand(64, generator=g))
             assert kept.gather(1, pick.unsqueeze(1)).all()
+
+
+# -- continuous batching --------------------------------------------------------------------------
+
+
+class BigramRows:
+    """Bigrams as a RowModel: each row at its own position, with its scene's own Bigram (the payload;
+    none: ``default``), so a row that attends to the wrong scene or position is caught."""
+
+    def __init__(self, default: Bigram, rows: int):
+        self.default, self.pos = default, torch.zeros(rows, dtype=torch.long)
+        self.models: list = [default] * rows
+        self.admitted: list = []
+
+    def admit(self, row, payload):
+        self.pos[row] = 0
+        self.models[row] = payload if isinstance(payload, Bigram) else self.default
+        self.admitted.append(payload)
+
+    def keep(self, rows):
+        self.pos = self.pos[rows]
+        self.models = [self.models[int(i)] for i in rows]
+
+    def step(self, tokens, slots):
+        assert len(tokens) == len(self.pos)
+        self.pos += 1  # each row has now seen pos tokens: these are the logits of position pos
+        return torch.stack(
+            [
+                m.by_token[t] + m.by_position[p] + s.float() * 0.01 + m.bias
+                for m, t, s, p in zip(self.models, tokens, slots, self.pos, strict=True)
+            ]
+        )
+
+
+@pytest.mark.parametrize("sampling", [GREEDY, Sampling(temperature=1.0, top_p=0.9)])
+@pytest.mark.parametrize("rows", [1, 3, 8])
+def test_decode_stream_gives_each_scene_what_it_decodes_alone(sampling: Sampling, rows: int) -> None:
+    # Continuous batching changes when a scene runs, never what it writes: each result is the
+    # scene decoded alone by decode() with its own seed, whatever the rows and the order.
+    from sslang.decoding import StreamItem, decode_stream
+
+    auto = build_automaton(load_language(), "native")
+    models = [Bigram(auto.vocab_size, seed=k, bias={auto.tokenizer.stop: -1.0}) for k in range(7)]
+    items = [StreamItem(payload=m, seed=100 + k, origin=(0.5 * k, 0.0, 0.0)) for k, m in enumerate(models)]
+    got = dict(decode_stream(BigramRows(models[0], rows), auto, items, rows, max_length=90, sampling=sampling))
+    assert sorted(got) == list(range(7))
+    lengths = set()
+    for k, item in enumerate(items):
+        alone = decode(item.payload, auto, 1, max_length=90, sampling=sampling, seed=item.seed, origin=item.origin)
+        assert got[k].tokens[0].tolist() == alone.tokens[0].tolist()
+        assert np.allclose(got[k].token_logprobs[0], alone.token_logprobs[0], atol=1e-5)
+        assert got[k].scenes[0] == alone.scenes[0] and got[k].origins == alone.origins
+        lengths.add(len(alone.tokens[0]))
+    assert len(lengths) > 2  # scenes of different lengths: rows were refilled at different steps
+
+
+def test_decode_stream_draws_items_only_as_rows_free_up_and_keeps_prefixes() -> None:
+    from sslang.decoding import StreamItem, decode_stream
+
+    auto = build_automaton(load_language(), "native")
+    model = Bigram(auto.vocab_size, seed=5, bias={auto.tokenizer.stop: -1.0})
+    walls = load_language().read(
+        "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0"
+    )
+    pulled: list[int] = []
+
+    def items():
+        for k in range(6):
+            pulled.append(k)
+            yield StreamItem(payload=k, prefix=walls if k % 2 else None, seed=k)
+
+    rows = BigramRows(model, 2)
+    seen = []
+    for k, out in decode_stream(rows, auto, items(), 2, max_length=120):
+        # at most the two running and the one just drawn into the freed row
+        assert len(pulled) <= len(seen) + 3
+        seen.append(k)
+        read_back(auto, out, 120)
+        if k % 2:
+            assert out.prefix_entities == [1] and out.scenes[0][0] == walls[0]
+    assert sorted(seen) == list(range(6)) and rows.admitted == list(range(6))
+    assert list(decode_stream(BigramRows(model, 2), auto, [], 2)) == []
+
+
+def test_decode_stream_raises_at_the_step_on_bad_logits() -> None:
+    from sslang.decoding import StreamItem, decode_stream
+
+    auto = build_automaton(load_language(), "native")
+
+    class Broken(BigramRows):
+        def step(self, tokens, slots):
+            out = super().step(tokens, slots)
+            if int(self.pos.max()) >= 5:
+                out[0] = float("nan")
+            return out
+
+    with pytest.raises(DecodeError, match=r"step \d+: .*row 0"):
+        list(decode_stream(Broken(Bigram(auto.vocab_size), 2), auto, [StreamItem(), StreamItem()], 2, max_length=60))

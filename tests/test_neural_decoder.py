@@ -53,3 +53,69 @@ def test_greedy_decoding_with_and_without_cache_is_identical():
     assert all(len(t) > 2 for t in a.tokens)  # something was decoded, not just START STOP
     for s in a.scenes:  # grammar-constrained: every scene reads back
         assert lang.read(s.write()) == s
+
+
+def test_cache_buffers_grow_and_reorder_without_changing_the_logits():
+    # Past the first buffer (64 positions) and its doubling, then rows reordered and dropped (beam
+    # search, compaction): every step still equals the full sequence of the rows it holds.
+    torch.manual_seed(2)
+    dec = Decoder(vocab_size=30, n_slots=5, d_model=16, n_layers=2, n_heads=2, max_length=400).eval()
+    mem = torch.randn(3, 7, 16)
+    mask = torch.ones(3, 7, dtype=torch.bool)
+    mask[2, 4:] = False
+    tok = torch.randint(0, 30, (3, 300))
+    slot = torch.randint(0, 5, (3, 300))
+    with torch.no_grad():
+        full = dec(tok, slot, mem, mask)
+        cache = dec.new_cache(mem, mask)
+        got = torch.cat([dec.step(tok[:, t : t + 1], slot[:, t : t + 1], cache) for t in range(150)], 1)
+        assert torch.allclose(got, full[:, :150], atol=1e-5)
+        assert cache.buffers[0][0].shape[2] >= 150 and cache.self_kv[0][0].shape[2] == 150
+        rows = torch.tensor([2, 0])  # row 1 finished; the others swap places
+        cache.reorder(rows)
+        rest = torch.cat([dec.step(tok[rows, t : t + 1], slot[rows, t : t + 1], cache) for t in range(150, 300)], 1)
+    assert torch.allclose(rest, dec(tok[rows], slot[rows], mem[rows], mask[rows])[:, 150:], atol=1e-5)
+
+
+def test_row_cache_rows_at_their_own_positions_equal_each_sequence_alone():
+    # Continuous batching: rows start at different steps, a finished row is refilled with a new
+    # scene (another memory size) and later dropped; each row's logits are its sequence's own.
+    torch.manual_seed(3)
+    dec = Decoder(vocab_size=30, n_slots=5, d_model=16, n_layers=2, n_heads=2, max_length=200).eval()
+    mems = [torch.randn(m, 16) for m in (5, 9, 3, 7)]
+    seqs = [torch.randint(0, 30, (n,)) for n in (90, 40, 70, 20)]
+    slots = [torch.randint(0, 5, (len(s),)) for s in seqs]
+    want = [
+        dec(s[None], sl[None], m[None], torch.ones(1, len(m), dtype=torch.bool))[0]
+        for s, sl, m in zip(seqs, slots, mems, strict=True)
+    ]
+    cache = dec.new_row_cache(2)
+    where = {0: 0, 1: 1}  # row -> sequence
+    pos = {0: 0, 1: 0}
+    dec.admit(cache, 0, mems[0])
+    got = {i: [] for i in range(4)}
+    with torch.no_grad():
+        dec.admit(cache, 1, mems[1])
+        queue = [2, 3]
+        while where:
+            rows = sorted(where)
+            tok = torch.stack([seqs[where[r]][pos[r]] for r in rows])
+            sl = torch.stack([slots[where[r]][pos[r]] for r in rows])
+            out = dec.step_rows(tok, sl, cache)
+            for j, r in enumerate(rows):
+                got[where[r]].append(out[j])
+                pos[r] += 1
+            done = [r for r in rows if pos[r] == len(seqs[where[r]])]
+            for r in done:
+                if queue:
+                    where[r], pos[r] = queue.pop(0), 0
+                    dec.admit(cache, r, mems[where[r]])
+                else:
+                    del where[r]
+            if done and not queue and len(where) < len(rows):
+                keep = [r for r in rows if r in where]
+                cache.keep(torch.tensor([rows.index(r) for r in keep], dtype=torch.long))
+                where = {i: where[r] for i, r in enumerate(keep)}
+                pos = {i: pos[r] for i, r in enumerate(keep)}
+    for i in range(4):
+        assert torch.allclose(torch.stack(got[i]), want[i], atol=1e-5), i

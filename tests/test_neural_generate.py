@@ -139,3 +139,19 @@ def test_compaction_cuts_a_plain_tensor_cache_to_the_open_rows(lang):
     kw = {"max_length": [20, 40, 60], "sampling": Sampling(temperature=1.0), "seed": 2, "check_every": 4}
     a, b = decode(step, auto, 3, compact=True, **kw), decode(step, auto, 3, **kw)
     assert [t.tolist() for t in a.tokens] == [t.tolist() for t in b.tokens]
+
+
+@pytest.mark.parametrize("sampling", [Sampling(temperature=0.0), Sampling(temperature=1.0)])
+def test_continuous_batching_gives_each_cloud_what_it_decodes_alone(lang, model, sampling):
+    # The RowCache pads memories to the widest scene and keeps each row at its own position; a
+    # cloud's result is still the one it gets alone (batch 1, decode's KV cache), sample included.
+    p = Predictor(model, lang)
+    clouds = _clouds(7)
+    alone = [p.predict([c], sampling=sampling, max_tokens=80, seed=5 + k)[0] for k, c in enumerate(clouds)]
+    streamed = p.predict(clouds, sampling=sampling, max_tokens=80, seed=5, batch_size=3)  # continuous
+    if not sampling.greedy:  # rows end at different steps, and are refilled at different steps
+        assert len({len(a.tokens) for a in alone}) > 1
+    for a, b in zip(alone, streamed, strict=True):
+        assert a.tokens.tolist() == b.tokens.tolist()
+        np.testing.assert_allclose(a.token_logprobs, b.token_logprobs, atol=1e-4)
+        assert a.scene == b.scene and a.origin.tolist() == b.origin.tolist() and a.voxels == b.voxels

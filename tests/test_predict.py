@@ -19,7 +19,8 @@ from sslang.cli import main
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
-from sslang.cli.predict import coordinate_reach, default_model, find_sources  # noqa: E402
+from sslang.cli.predict import coordinate_reach, default_model, find_sources, load_cloud  # noqa: E402
+from sslang.decoding import Sampling  # noqa: E402
 from sslang.metrics.confidence import confidences  # noqa: E402
 from sslang.neural.checkpoint import read_metadata, save_checkpoint, vocabulary_tables  # noqa: E402
 from sslang.neural.data import toy_room  # noqa: E402
@@ -85,7 +86,8 @@ def test_folder_of_scenes_predict_eval_compile(tiny_ckpt, scenes, tmp_path):
 
 
 def test_world_coordinates_are_restored(tiny_ckpt, tmp_path):
-    # The model decodes in the frame shifted to the cloud's minimum corner; the output must not be.
+    # The model decodes in the frame shifted to the cloud's minimum corner; the output must not be:
+    # every coordinate is the frame's plus the origin, in the Predictor's scenes and in predict's files.
     from sslang.neural.inference import Predictor
 
     folder = toy_room(tmp_path / "far", 4.0, 3.0, corner=(30.0, 20.0))
@@ -95,9 +97,21 @@ def test_world_coordinates_are_restored(tiny_ckpt, tmp_path):
     out = tmp_path / "far.txt"
     r = run("predict", folder, "-o", out, "--model", tiny_ckpt, "--max-tokens", "300", "--temperature", "1", "-q")
     assert r.exit_code == 0, r.output
-    scene = load_language().read_file(out)
-    xs = [e["a_x"] for e in scene.of("make_wall")] + [e["position_x"] for e in scene.of("make_door")]
-    assert all(x >= 30.0 - 1e-6 for x in xs)  # shifted back: coordinates start at the cloud's corner
+    world = load_language().read_file(out)
+    [source] = find_sources([folder])
+    cloud, _ = load_cloud(source, coordinate_reach(p.language))
+    [(_, same)] = p.predict_stream([cloud], max_tokens=300, sampling=Sampling(temperature=1.0))
+    assert world == same.scene  # the file is the Predictor's scene, written and read back
+    frame = p.language.tokenizer("native").detokenize(same.tokens)  # the model's own frame
+    compared = 0
+    for w, f in zip(world, frame, strict=True):
+        for prm in w.decl.params:
+            axis = getattr(prm.type, "axis", None)
+            if axis:
+                o = same.origin["xyz".index(axis)]
+                assert w[prm.key] == pytest.approx(f[prm.key] + o, abs=1e-4), (w, prm.key)
+                compared += 1
+    assert compared > 10 and same.origin[0] > 29.0
 
 
 def test_single_file_stdout_and_cloud_formats(tiny_ckpt, scenes, tmp_path):
@@ -253,7 +267,7 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
 
     path = _shipped()
     shipped = importlib.resources.files("sslang.neural") / "shipped"
-    stages = {name: recipe_from(str(shipped / f"{name}.toml")) for name in ("rooms", "ase", "small")}
+    stages = {name: recipe_from(str(shipped / f"{name}.toml")) for name in ("rooms", "ase", "ase2", "small")}
     meta = read_metadata(path)
     last = stages["small"]
     assert PRESETS[last.model].as_dict() == meta["config"]

@@ -323,3 +323,19 @@ def test_ase_yaw_canonicalization_is_the_release_fold(base):
     square = box[0].replace(scale_y=2.0)
     (e,) = tok.canonical(box.replace([square]))
     assert -np.pi <= e["angle_z"] < -np.pi / 2  # folded by pi/2
+
+
+def test_ase_value_less_than_a_bin_below_the_range_is_bin_0_as_in_the_release(base):
+    # Real walls can sit a little outside their cloud's minimum corner: the release's int()
+    # truncates (x - lo) / (hi - lo) * 640 toward zero, so -0.2 of a bin is bin 0, not an error.
+    scene = base.read(
+        "make_wall, id=0, a_x=0.0, a_y=1.0, a_z=0.0, b_x=4.0, b_y=1.0, b_z=0.0, height=2.5, thickness=0.0"
+    )
+    tok = base.tokenizer("ase")
+    origin = (0.01, 0.0, 0.0)  # a_x lands at -0.01 m, a fifth of a 5 cm bin below 0
+    seq = tok.tokenize(scene, origin=origin)
+    assert seq.tokens.tolist() == reference_ase_tokens(scene, origin, list(tok.classes))
+    assert seq.tokens[3] == 6  # a_x: bin 0
+    # A full bin below is a negative bin in the release (a helper token id: garbage): an error here.
+    with pytest.raises(TokenizeError, match=r"a_x=0.0 is outside the ase range \[0, 32\] after the origin shift"):
+        tok.tokenize(scene, origin=(0.06, 0.0, 0.0))

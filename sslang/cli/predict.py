@@ -350,7 +350,14 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     help="Draw K samples a scene and keep the one of the highest mean token log-probability.",
 )
 @click.option("--beam", default=1, show_default=True, type=click.IntRange(min=1), help="Beam search with N beams.")
-@click.option("--batch", "batch_size", default=8, show_default=True, type=click.IntRange(min=1), help="Scenes a batch.")
+@click.option(
+    "--batch",
+    "batch_size",
+    default=8,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Scenes decoded together; when one ends, the next input takes its row (--beam, --samples: batches).",
+)
 @click.option("--max-tokens", type=click.IntRange(min=2), help="Cap on each sequence (default: the model's).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the sampling.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda, ...).")
@@ -458,49 +465,82 @@ def predict_command(
     failures: list[str] = []
     written = 0
     t0 = time.perf_counter()
-    for group in _batches(sources, batch_size):
-        clouds, prefixes, ok = [], [], []
-        for s in group:
-            try:
-                pts, warnings = load_cloud(s, reach)
-                known = None
-                if prefix_root is not None:
-                    pf = _prefix_file(prefix_root, s)
-                    if pf is None:
-                        raise SslangError(f"{s.path}: no {s.name}.txt (or .ssl) in the --prefix folder {prefix_root}")
-                    known = read_path(lang, pf)
-            except (SslangError, OSError) as e:
-                failures.append(str(e))
-                bar.write(f"error: {e}", file=sys.stderr)
-                continue
-            for w in warnings:
-                bar.write(f"{s.path}: warning: {w}", file=sys.stderr)
-            clouds.append(pts)
-            prefixes.append(known)
-            ok.append(s)
-        if clouds:
-            try:
-                preds = predict_clouds(
-                    predictor,
-                    clouds,
-                    sampling=sampling,
-                    samples=samples,
-                    beam=beam,
-                    max_tokens=max_tokens,
-                    seed=seed + written,
-                    prefixes=prefixes if prefix_root is not None else None,
-                )
-            except SslangError as e:
-                fail(f"{', '.join(str(s.path) for s in ok)}: {e}")
-            for s, (scene, logps) in zip(ok, preds, strict=True):
-                text = scene_text(scene, logps, [*header, f"input: {s.path}"])
-                target = targets[s.name]
-                if target is None:
-                    click.echo(text, nl=False)
-                else:
-                    write_atomic(target, text.encode("utf-8"))
-                written += 1
-        bar.update(len(group))
+
+    def load(s: Source) -> tuple[np.ndarray, Scene | None] | None:
+        """The cloud and prefix of ``s``, or None (reported) when they cannot be read."""
+        try:
+            pts, warnings = load_cloud(s, reach)
+            known = None
+            if prefix_root is not None:
+                pf = _prefix_file(prefix_root, s)
+                if pf is None:
+                    raise SslangError(f"{s.path}: no {s.name}.txt (or .ssl) in the --prefix folder {prefix_root}")
+                known = read_path(lang, pf)
+        except (SslangError, OSError) as e:
+            failures.append(str(e))
+            bar.write(f"error: {e}", file=sys.stderr)
+            return None
+        for w in warnings:
+            bar.write(f"{s.path}: warning: {w}", file=sys.stderr)
+        return pts, known
+
+    def write(s: Source, scene: Scene, logps: np.ndarray) -> None:
+        nonlocal written
+        text = scene_text(scene, logps, [*header, f"input: {s.path}"])
+        target = targets[s.name]
+        if target is None:
+            click.echo(text, nl=False)
+        else:
+            write_atomic(target, text.encode("utf-8"))
+        written += 1
+
+    if beam == 1 and samples == 1:
+        # Continuous batching: each scene is written the moment it ends, and the next one is read
+        # then, into the freed row (the batch stays full until the inputs run out).
+        ok: list[Source] = []
+        done: set[int] = set()
+
+        def loaded() -> Iterator[tuple[np.ndarray, Scene | None]]:
+            for s in sources:
+                got = load(s)
+                if got is None:
+                    bar.update(1)
+                    continue
+                ok.append(s)
+                yield got
+
+        try:
+            for k, pred in predictor.predict_stream(
+                loaded(), sampling=sampling, max_tokens=max_tokens, seed=seed, batch_size=min(batch_size, len(sources))
+            ):
+                write(ok[k], pred.scene, pred.entity_logprobs)
+                done.add(k)
+                bar.update(1)
+        except SslangError as e:
+            running = ", ".join(str(s.path) for i, s in enumerate(ok) if i not in done)
+            fail(f"{e} (while predicting {running})")
+    else:
+        for group in _batches(sources, batch_size):
+            got = [(s, load(s)) for s in group]
+            ok = [s for s, g in got if g is not None]
+            pairs = [g for _, g in got if g is not None]
+            if pairs:
+                try:
+                    preds = predict_clouds(
+                        predictor,
+                        [g[0] for g in pairs],
+                        sampling=sampling,
+                        samples=samples,
+                        beam=beam,
+                        max_tokens=max_tokens,
+                        seed=seed + written,
+                        prefixes=[g[1] for g in pairs] if prefix_root is not None else None,
+                    )
+                except SslangError as e:
+                    fail(f"{', '.join(str(s.path) for s in ok)}: {e}")
+                for s, (scene, logps) in zip(ok, preds, strict=True):
+                    write(s, scene, logps)
+            bar.update(len(group))
     bar.close()
     seconds = time.perf_counter() - t0
     if not quiet:
