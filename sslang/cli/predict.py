@@ -356,7 +356,7 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     default=8,
     show_default=True,
     type=click.IntRange(min=1),
-    help="Scenes decoded together; when one ends, the next input takes its row (--beam, --samples: batches).",
+    help="Scenes decoded together; when one ends, the next input takes its row (--beam/--samples: fixed).",
 )
 @click.option("--max-tokens", type=click.IntRange(min=2), help="Cap on each sequence (default: the model's).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the sampling.")
