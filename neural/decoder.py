@@ -158,11 +158,8 @@ class KVCache:
         buf = self.buffers[layer]
         if buf is None or a + n > buf[0].shape[2]:
             cap = max(64, 2 * (a + n))
-            grown = tuple(z.new_empty((*z.shape[:2], cap, z.shape[3])) for z in (k, v))
-            if buf is not None:
-                for g, old in zip(grown, buf, strict=True):
-                    g[:, :, :a] = old[:, :, :a]
-            buf = self.buffers[layer] = grown  # type: ignore[assignment]
+            old = (k[:, :, :0], v[:, :, :0]) if buf is None else buf
+            buf = self.buffers[layer] = (_with_capacity(old[0], cap), _with_capacity(old[1], cap))
         buf[0][:, :, a : a + n] = k
         buf[1][:, :, a : a + n] = v
         return buf[0][:, :, : a + n], buf[1][:, :, : a + n], None
@@ -198,6 +195,11 @@ class KVCache:
         return self
 
 
+def _with_capacity(buf: torch.Tensor, cap: int) -> torch.Tensor:
+    """``buf`` [B, H, T, e] padded along T to ``cap`` positions (its content kept, the rest zeros)."""
+    return F.pad(buf, (0, 0, 0, cap - buf.shape[2]))
+
+
 def _regrow(buf: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
     out = buf.new_empty((len(rows), *buf.shape[1:]))
     out[:, :, :n] = buf[rows, :, :n]
@@ -222,7 +224,6 @@ class RowCache:
     """
 
     def __init__(self, n_layers: int, rows: int, heads: int, head_dim: int, device: torch.device, dtype: torch.dtype):
-        self.n_layers, self.heads, self.head_dim = n_layers, heads, head_dim
         z = torch.zeros((rows, heads, 0, head_dim), device=device, dtype=dtype)
         self.memory_k = [z] * n_layers
         self.memory_v = [z] * n_layers
@@ -231,6 +232,7 @@ class RowCache:
         self.v = [z] * n_layers
         self.lengths = torch.zeros(rows, dtype=torch.int64, device=device)
         self._rows = torch.arange(rows, device=device)
+        self._max_length = 0  # the longest history, set by begin_step
         self._step_mask: torch.Tensor | None = None
         self.attn_mask: torch.Tensor | None = None
 
@@ -265,8 +267,7 @@ class RowCache:
         need = int(self._max_length) + 1
         if need > self.k[layer].shape[2]:
             cap = max(64, 2 * need)
-            grow = lambda z: F.pad(z, (0, 0, 0, cap - z.shape[2]))  # noqa: E731
-            self.k[layer], self.v[layer] = grow(self.k[layer]), grow(self.v[layer])
+            self.k[layer], self.v[layer] = _with_capacity(self.k[layer], cap), _with_capacity(self.v[layer], cap)
         self.k[layer][self._rows, :, self.lengths] = k[:, :, 0]
         self.v[layer][self._rows, :, self.lengths] = v[:, :, 0]
         return self.k[layer][:, :, :need], self.v[layer][:, :, :need], self._step_mask

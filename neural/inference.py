@@ -246,9 +246,9 @@ class Predictor:
                     seed=seed + k,
                 )
 
-        rows = self.model.row_model(max(1, batch_size))
+        rows = self.model.row_model(batch_size)
         for k, dec in decode_stream(
-            rows, self.automaton, stream(), max(1, batch_size), max_length=cap, sampling=sampling, device=self.device
+            rows, self.automaton, stream(), batch_size, max_length=cap, sampling=sampling, device=self.device
         ):
             v = voxels.pop(k)
             yield (

@@ -288,13 +288,7 @@ def decode(
             nxt = forced
         else:
             masked, cache = run.masked_step(step, t, cache)
-            free = forced < 0
-            chosen = choose(masked, sampling, uniforms)
-            lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
-            if not bool((torch.isfinite(lp) | ~free).all()):
-                _raise_bad(batch, masked, free, t)
-            # Forced rows take their token (the prefix's, or the only allowed one) at log-probability 0.
-            nxt, logprobs[:, t] = torch.where(free, chosen, forced), torch.where(free, lp, 0.0)
+            nxt, logprobs[:, t] = _pick(batch, masked, forced, forced < 0, sampling, uniforms, t)
         tokens[:, t] = nxt
         batch.advance(nxt)
         slots[:, t] = batch.slots
@@ -531,15 +525,11 @@ def decode_stream(
         forced = batch.forced()
         p = pre.gather(1, at).squeeze(1)
         forced = forced.where(p < 0, p)
-        chosen = choose(masked, sampling, uniforms.gather(1, at).squeeze(1))
-        lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
-        free = (forced < 0) & live
-        if not bool((torch.isfinite(lp) | ~free).all()):
-            _raise_bad(batch, masked, free, step)
-        nxt = torch.where(free, chosen, forced).where(live, tok.pad)  # rows without a sequence: PAD
+        nxt, lp = _pick(batch, masked, forced, (forced < 0) & live, sampling, uniforms.gather(1, at).squeeze(1), step)
+        nxt = nxt.where(live, tok.pad)  # rows without a sequence: PAD
         where = pos.clamp(max=width)
         tokens[everyone, where] = nxt
-        logprobs[everyone, where] = torch.where(free, lp, 0.0)
+        logprobs[everyone, where] = lp
         batch.advance(nxt)
         slots[everyone, where] = batch.slots
         pos += live.long()
@@ -677,6 +667,21 @@ def _add_row(
     out.prefix_entities.append(int((starts < prefix_length).sum()))
     out.origins.append(origin)
     out.scenes.append(tok.detokenize(seq, origin))
+
+
+def _pick(
+    batch: BatchState, masked: Any, forced: Any, free: Any, sampling: Sampling, uniforms: Any, t: int
+) -> tuple[Any, Any]:
+    """One step's tokens and log-probabilities: rows with a choice (``free``) draw from ``masked``;
+    forced rows take their token (the prefix's, or the only allowed one) at log-probability 0. A free
+    row without a legal choice is a DecodeError naming the step."""
+    import torch
+
+    chosen = choose(masked, sampling, uniforms)
+    lp = torch.log_softmax(masked.float(), dim=-1).gather(1, chosen.unsqueeze(1)).squeeze(1)
+    if not bool((torch.isfinite(lp) | ~free).all()):
+        _raise_bad(batch, masked, free, t)
+    return torch.where(free, chosen, forced), torch.where(free, lp, 0.0)
 
 
 def _raise_bad(batch: BatchState, masked: Any, free: Any, t: int) -> None:

@@ -20,8 +20,9 @@ to each token embedding, and it is the state of the decoding automaton.
     make_bbox 10, extensions next), values ``bin + 6``; ``id`` and ``*_id``
     keys are not tokenized; 640 truncating bins over the released ranges
     (toward zero, as the release's ``int()``: a value less than one bin below
-    a range's start is bin 0), decoded at the lower bin edge; coordinates shifted by an origin (the point
-    cloud's minimum corner) in float32 as the release's tensors do; the release's
+    a range's start is bin 0), decoded at the lower bin edge; coordinates
+    shifted by an origin (the point cloud's minimum corner) in float32 as the
+    release's tensors do; the release's
     type sequence (42 types, PART/STOP swapped relative to the values; extension
     types are appended after NUM); entities sorted as its training targets are
     (wall corners swapped so a < b). ``canonicalize=True`` also folds bbox yaw
