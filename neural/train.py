@@ -5,7 +5,7 @@ A run is described by a :class:`Recipe`: a TOML or JSON file (``sslang train --c
 and/or flags (flags win). ``RUN/`` (``--out``) receives:
 
 - ``metrics.jsonl``: one JSON object per log line (step, the objective ``loss``, its cross-entropy
-  ``ce``, lr, tokens/s) and per validation (cross-entropy, the teacher-forced value error,
+  ``ce``, lr, tokens/s) and per validation (cross-entropy, the teacher-forced value error overall and per command,
   wall/door/window F1 at 5/10/20 cm, average F1);
 - ``curves.png``: the cross-entropy, value-error and F1 curves;
 - ``model.safetensors``: the latest weights with their language (see :mod:`.checkpoint`);
@@ -417,7 +417,7 @@ def validate(
     tok = dataset.tokenizer
     real = RealSlots(tok, device)
     total, count = 0.0, 0
-    errors = []
+    errors, error_slots = [], []
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
@@ -427,6 +427,7 @@ def validate(
         sel = valid & real.select(slots)
         if sel.any():
             errors.append(real.argmax_error(logits[sel], target[sel], slots[sel]).cpu())
+            error_slots.append(slots[sel].cpu())
     out: dict[str, Any] = {"val_loss": total / max(count, 1)}
     if errors:
         # Teacher-forced: how far the most likely value is from the true one, given the true prefix.
@@ -436,6 +437,22 @@ def validate(
             "median": float(e.median()),
             "mean": float(e.mean()),
             "within_10cm": float((e <= 0.1).float().mean()),
+        }
+        # Per command too: a class that lags (openings behind walls) shows here before in its F1.
+        command_of = torch.full((tok.n_slots,), -1, dtype=torch.int64)
+        names = sorted(tok.fields)
+        for c, name in enumerate(names):
+            for f in tok.fields[name]:
+                command_of[f.slot] = c
+        cmd = command_of[torch.cat(error_slots)]
+        out["val_value_error_by_command"] = {
+            name: {
+                "mean": float(e[cmd == c].mean()),
+                "within_10cm": float((e[cmd == c] <= 0.1).float().mean()),
+                "values": int((cmd == c).sum()),
+            }
+            for c, name in enumerate(names)
+            if (cmd == c).any()
         }
     k = min(recipe.val_scenes, len(dataset))
     if k:
@@ -732,6 +749,8 @@ def train(
                 writer.add_scalar("val/loss", v["val_loss"], step)
                 if v.get("avg_f1") is not None:
                     writer.add_scalar("val/avg_f1", v["avg_f1"], step)
+                for cmd, e in v.get("val_value_error_by_command", {}).items():
+                    writer.add_scalar(f"val/value_error/{cmd}", e["mean"], step)
             plot_curves(out)
             result.update(v)
             if bar is not None:

@@ -158,6 +158,25 @@ def test_the_distance_term_trains_and_resumes_bit_for_bit(rooms, tmp_path):
     assert not (tmp_path / "c").exists()  # refused before its run folder was made
 
 
+def test_validation_breaks_the_value_error_down_by_command(rooms, tmp_path):
+    import json
+
+    train(_recipe(rooms, tmp_path / "v", val=[str(rooms / "data")], val_every=5, val_scenes=1), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "v" / "metrics.jsonl").read_text().splitlines()]
+    v = [r for r in rows if "val_loss" in r][-1]
+    by = v["val_value_error_by_command"]
+    assert set(by) == {"make_wall", "make_door"}  # the toy rooms have walls and (half of them) a door
+    # The commands partition the values: their weighted means are the overall mean.
+    total = sum(c["values"] for c in by.values())
+    mean = sum(c["mean"] * c["values"] for c in by.values()) / total
+    assert mean == pytest.approx(v["val_value_error"]["mean"], rel=1e-5)
+    assert all(0.0 <= c["within_10cm"] <= 1.0 and c["values"] > 0 for c in by.values())
+    info = CliRunner().invoke(cli, ["model", "info", str(tmp_path / "v" / "model.safetensors")])
+    assert info.exit_code == 0, info.output
+    door = next(x for x in info.output.splitlines() if x.strip().startswith("make_door"))
+    assert f"mean error {by['make_door']['mean']:.3f}" in door
+
+
 def _plain_run(rooms: Path, tmp_path: Path) -> Path:
     train(_recipe(rooms, tmp_path / "plain"), progress=False)
     return tmp_path / "plain" / "model.safetensors"

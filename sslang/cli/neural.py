@@ -126,4 +126,8 @@ def info_command(checkpoint: str, as_json: bool) -> None:
         for cls, f in (val.get("f1") or {}).items():
             figures = [f"F1@{k} {f[k]:.3f}" for k in ("5cm", "10cm", "20cm") if k in f]
             lines.append(f"  {cls:<10} " + ", ".join(figures) + (f", average F1 {f['avg']:.3f}" if "avg" in f else ""))
+        for cmd, e in (val.get("val_value_error_by_command") or {}).items():
+            lines.append(
+                f"  {cmd:<12} teacher-forced values: mean error {e['mean']:.3f}, {e['within_10cm']:.1%} within 10 cm"
+            )
     click.echo("\n".join(lines))
