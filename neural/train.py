@@ -511,6 +511,10 @@ def plot_curves(run: Path) -> Path | None:
         steps = [s for s, _ in err]
         ax2.plot(steps, [e["mean"] for _, e in err], "o-", label="mean")
         ax2.plot(steps, [e["median"] for _, e in err], "o-", label="median")
+        by = [(r["step"], r["val_value_error_by_command"]) for r in rows if "val_value_error_by_command" in r]
+        for cmd in sorted({c for _, b in by for c in b}):
+            pts = [(s, b[cmd]["mean"]) for s, b in by if cmd in b]
+            ax2.plot(*zip(*pts, strict=True), "--", label=f"mean, {cmd}")
         ax2.set_yscale("symlog", linthresh=0.01)  # a median of exactly 0 (the right bin) stays on the plot
         ax2.set_ylim(bottom=0)
         ax2.legend()
