@@ -11,7 +11,8 @@ Rows (see benchmarks/run.py):
 - decoder training tokens/s (teacher forcing, forward+backward) for ``small`` and ``paper``;
 - greedy generation tokens/s with the KV cache against recomputing the prefix, batch 1 and 16, for
   ``small`` and ``paper``, and the time a ``paper`` decoder takes to write a 500-token scene
-  (goal ≤ 2 s; cache ≥ 5× faster than recomputing at 500 tokens);
+  (goal ≤ 2 s; cache ≥ 5× faster than recomputing at 500 tokens), and with int8 weights in its
+  linear layers (``predict --int8``) against float32;
 - training throughput (scenes/s) of ``small``: one process against 2-process DDP (gloo, torchrun).
 
 Torch uses its default thread count (2 here); ``torch.compile`` is not used (slower on this CPU).
@@ -19,6 +20,7 @@ Torch uses its default thread count (2 here); ``torch.compile`` is not used (slo
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import subprocess
@@ -33,6 +35,7 @@ import torch
 
 from sslang import load_language
 from sslang.neural.model import PRESETS, build_model
+from sslang.neural.quantize import quantize_int8
 from sslang.neural.sparse import SparseTensor
 from sslang.voxels import voxelize
 
@@ -257,6 +260,14 @@ def _generation_rows(quick: bool) -> list[dict[str, Any]]:
             memory, mask = torch.randn(b, 256, d), torch.ones(b, 256, dtype=torch.bool)
             t_cache = _generate(dec, memory, mask, n, True)
             t_full = _generate(dec, memory, mask, n, False) if (b == 1 or name == "small" or quick) else None
+            if name == "paper" and b == 1:
+                # int8 weights against float32, alternating, best of two each: this machine's speed
+                # drifts by tens of percent within minutes, and the ratio should not measure that.
+                int8 = copy.deepcopy(dec)
+                quantize_int8(int8)
+                t_int8 = _generate(int8, memory, mask, n, True)
+                t_cache = min(t_cache, _generate(dec, memory, mask, n, True))
+                t_int8 = min(t_int8, _generate(int8, memory, mask, n, True))
             row = dict(
                 benchmark=f"greedy generation, {name}, batch {b}, {n} tokens, 256 memory tokens",
                 metric="tokens/s with KV cache",
@@ -275,6 +286,16 @@ def _generation_rows(quick: bool) -> list[dict[str, Any]]:
                         value=t_cache,
                         unit="s",
                         baseline="goal 2 s",
+                    )
+                )
+                rows.append(
+                    dict(
+                        benchmark=f"paper decoder, int8 weights (predict --int8), writes a {n}-token scene",
+                        metric="time",
+                        value=t_int8,
+                        unit="s",
+                        baseline=f"float32 weights ({t_cache:.2f} s); goal 2 s",
+                        ratio=t_cache / t_int8,
                     )
                 )
             rows.append(row)

@@ -47,6 +47,7 @@ from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
 from .model import SceneScriptModel, VoxelBatch
+from .quantize import quantize_int8
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
 
@@ -86,20 +87,36 @@ def voxel_batch(voxel_sets: Sequence[Voxels]) -> VoxelBatch:
 class Predictor:
     """A trained model with its language, ready to turn point clouds into scenes."""
 
-    def __init__(self, model: SceneScriptModel, language: Language, profile: str = "native", device: Any = None):
+    def __init__(
+        self,
+        model: SceneScriptModel,
+        language: Language,
+        profile: str = "native",
+        device: Any = None,
+        *,
+        int8: bool = False,
+    ):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.model = model.to(self.device).eval()
+        #: the decoder's linear layers hold int8 weights (:mod:`sslang.neural.quantize`)
+        self.int8 = int8
+        if int8:
+            quantize_int8(self.model.decoder)
         self.language = language
         self.profile = profile
         self.automaton = build_automaton(language, profile)
         self.info: dict[str, Any] = {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, language: Language | None = None, device: Any = None) -> Predictor:
+    def from_checkpoint(
+        cls, path: str | Path, *, language: Language | None = None, device: Any = None, int8: bool = False
+    ) -> Predictor:
         """Load ``path`` (see :func:`~sslang.neural.checkpoint.load_checkpoint`): into its own
-        language by default, or into ``language`` (remapped by meaning)."""
+        language by default, or into ``language`` (remapped by meaning). ``int8``: decode with int8
+        weights in the decoder's linear layers (:func:`~sslang.neural.quantize.quantize_int8`),
+        faster for a large model on a CPU."""
         ck = load_checkpoint(path, language)
-        p = cls(ck.model, ck.language, ck.profile, device)
+        p = cls(ck.model, ck.language, ck.profile, device, int8=int8)
         p.info = ck.info
         return p
 
@@ -225,7 +242,7 @@ class Predictor:
         """
         if batch_size <= 1:  # one row: decode's loop, whose forced tokens skip the model
             for k, item in enumerate(items):
-                points, prefix = item if isinstance(item, tuple) else (item, None)
+                points, prefix = _cloud_and_prefix(item)
                 [p] = self.predict(
                     [points], sampling=sampling, max_tokens=max_tokens, seed=seed + k, batch_size=1, prefix=[prefix]
                 )
@@ -237,7 +254,7 @@ class Predictor:
 
         def stream() -> Iterator[StreamItem]:
             for k, item in enumerate(items):
-                points, prefix = item if isinstance(item, tuple) else (item, None)
+                points, prefix = _cloud_and_prefix(item)
                 v = voxels[k] = self.voxelize(points)
                 yield StreamItem(
                     payload=voxel_batch([v]).to(self.device),
@@ -263,3 +280,8 @@ class Predictor:
                     dec.prefix_entities[0],
                 ),
             )
+
+
+def _cloud_and_prefix(item: np.ndarray | tuple[np.ndarray, Scene | None]) -> tuple[np.ndarray, Scene | None]:
+    """An item of :meth:`Predictor.predict_stream`: a cloud, or (cloud, prefix or None)."""
+    return item if isinstance(item, tuple) else (item, None)

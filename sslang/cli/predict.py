@@ -361,6 +361,12 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
 @click.option("--max-tokens", type=click.IntRange(min=2), help="Cap on each sequence (default: the model's).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the sampling.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device (cpu, cuda, ...).")
+@click.option(
+    "--int8",
+    is_flag=True,
+    help="Int8 weights in the decoder's linear layers: about 2.4x faster decoding for a large "
+    "(paper-size) model on a CPU; none for the shipped small model.",
+)
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary.")
 @ext_option
@@ -377,6 +383,7 @@ def predict_command(
     max_tokens: int | None,
     seed: int,
     device: str,
+    int8: bool,
     force: bool,
     quiet: bool,
     exts: tuple[str, ...],
@@ -446,7 +453,7 @@ def predict_command(
                 )
         else:
             selected = _installed_language(meta)
-        predictor = Predictor.from_checkpoint(ckpt, language=selected, device=device)
+        predictor = Predictor.from_checkpoint(ckpt, language=selected, device=device, int8=int8)
     except (SslangError, OSError) as e:
         fail(str(e))
     lang = predictor.language
@@ -454,7 +461,7 @@ def predict_command(
         fail(f"--max-tokens {max_tokens} is more than the model's {predictor.model.config.max_length}")
     reach = coordinate_reach(lang, predictor.profile)
     step = predictor.info.get("step", "?")
-    how = _describe(sampling, samples, beam, seed)
+    how = _describe(sampling, samples, beam, seed) + (", int8 decoder" if int8 else "")
     header = [f"predicted by sslang predict: {ckpt.name} (step {step}), {how}"]
     if (p := _pragma(lang)) is not None:
         header.insert(0, p)
