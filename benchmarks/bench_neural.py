@@ -3,12 +3,16 @@
 Rows (see benchmarks/run.py):
 - encoder forward+backward at ``paper`` size on a real-size scene (about 70k voxels, simulated by
   ``sslang synth``), against spconv's CPU build on the same weights (outputs checked equal). spconv
-  is benchmark-only: ``pip install spconv`` by hand (its CPU backward is patched here with
-  ``spconv.pytorch.ops.get_current_stream = lambda: 0``); without it the row says so. spconv 2.3.8's
+  is benchmark-only, installed by hand without its dependencies (they would pull a CUDA torch):
+  ``pip install --no-deps spconv cumm pccm ccimport pybind11 fire portalocker ninja``. Its CPU
+  backward is patched here with ``spconv.pytorch.ops.get_current_stream = lambda: 0``; without it
+  the row says so. spconv 2.3.8's
   CPU build is not deterministic with 2 threads at this size (two runs of one SubMConv3d on the same
   70k voxels differ by up to 3.4 on a few rows; ours is bit-stable and matches a brute-force sum
   there), so the "max |difference|" row can be far from 0: compare with OMP_NUM_THREADS=1 (0.0 at 22k);
-- decoder training tokens/s (teacher forcing, forward+backward) for ``small`` and ``paper``;
+- the same with ``train --precision bf16``'s autocast (bfloat16 products) against float32;
+- decoder training tokens/s (teacher forcing, forward+backward) for ``small`` and ``paper``, in
+  float32 and with bfloat16 products;
 - greedy generation tokens/s with the KV cache against recomputing the prefix, batch 1 and 16, for
   ``small`` and ``paper``, and the time a ``paper`` decoder takes to write a 500-token scene
   (goal ≤ 2 s; cache ≥ 5× faster than recomputing at 500 tokens), and with int8 weights in its
@@ -130,27 +134,32 @@ def _encoder_rows(quick: bool) -> list[dict[str, Any]]:
     feats = torch.from_numpy(v.features)
     params = sum(p.numel() for p in enc.parameters())
 
-    def ours():
+    def ours(bf16: bool = False):
         enc.zero_grad()
-        out = enc.sparse_forward(SparseTensor.from_coords(coords, feats, 1))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # as train --precision bf16
+            out = enc.sparse_forward(SparseTensor.from_coords(coords, feats, 1))
         out.features.square().mean().backward()
         return out
 
     t_ours = _time(ours, 1 if quick else 2)
+    t_bf16 = _time(lambda: ours(True), 1 if quick else 2)
+    size = f"{'small' if quick else 'paper'} ({params / 1e6:.1f}M), {len(v)} voxels"
     rows = [
+        dict(benchmark=f"encoder fwd+bwd, {size}", metric="best", value=t_ours, unit="s", baseline=None),
         dict(
-            benchmark=f"encoder fwd+bwd, {'small' if quick else 'paper'} ({params / 1e6:.1f}M), {len(v)} voxels",
+            benchmark=f"encoder fwd+bwd, bf16 products (train --precision bf16), {size}",
             metric="best",
-            value=t_ours,
+            value=t_bf16,
             unit="s",
-            baseline=None,
-        )
+            baseline=f"float32 ({t_ours:.2f} s)",
+            ratio=t_ours / t_bf16,
+        ),
     ]
     try:
         import spconv.pytorch as sp
         import spconv.pytorch.ops as ops
     except ImportError:
-        rows[0]["baseline"] = "spconv unavailable: install by hand (pip install spconv)"
+        rows[0]["baseline"] = "spconv unavailable: install by hand (see the module docstring)"
         return rows
     ops.get_current_stream = lambda: 0  # its CPU backward asks for a CUDA stream otherwise
     levels = _spconv_trunk(enc, sp)
@@ -171,7 +180,9 @@ def _encoder_rows(quick: bool) -> list[dict[str, Any]]:
     same = np.array_equal(ka[oa], kb[ob])
     err = float((a.features.detach()[oa] - b.features.detach()[ob]).abs().max()) if same else float("nan")
     t_sp = _time(theirs, 1 if quick else 2)
-    rows[0].update(baseline=f"spconv {sp.__name__ and _spconv_version()} CPU", ratio=t_sp / t_ours)
+    spconv = f"spconv {_spconv_version()} CPU"
+    rows[0].update(baseline=spconv, ratio=t_sp / t_ours)
+    rows[1].update(baseline=f"{spconv} ({t_sp:.2f} s); float32 ours {t_ours:.2f} s", ratio=t_sp / t_bf16)
     rows.append(
         dict(
             benchmark="encoder output vs spconv (same weights)",
@@ -208,20 +219,31 @@ def _decoder_training_rows(quick: bool) -> list[dict[str, Any]]:
         mask = torch.ones(b, m, dtype=torch.bool)
         opt = torch.optim.AdamW(dec.parameters(), lr=1e-4)
 
-        def step(dec=dec, tokens=tokens, slots=slots, memory=memory, mask=mask, opt=opt):
-            loss = torch.nn.functional.cross_entropy(dec(tokens, slots, memory, mask).flatten(0, 1), tokens.flatten())
+        def step(dec=dec, tokens=tokens, slots=slots, memory=memory, mask=mask, opt=opt, bf16=False):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                logits = dec(tokens, slots, memory, mask)
+            loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1).float(), tokens.flatten())
             loss.backward()
             opt.step()
             opt.zero_grad()
 
         s = _time(step, 1 if quick else 2)
+        s16 = _time(lambda step=step: step(bf16=True), 1 if quick else 2)
+        shape = f"B={b} T={t}, {m} memory tokens"
         rows.append(
             dict(
-                benchmark=f"decoder training step, {name}, B={b} T={t}, {m} memory tokens",
+                benchmark=f"decoder training step, {name}, {shape}", metric="tokens/s", value=b * t / s, unit="tokens/s"
+            )
+        )
+        rows[-1]["step_s"] = s
+        rows.append(
+            dict(
+                benchmark=f"decoder training step, {name}, bf16 products, {shape}",
                 metric="tokens/s",
-                value=b * t / s,
+                value=b * t / s16,
                 unit="tokens/s",
-                step_s=s,
+                baseline=f"float32 ({b * t / s:.0f} tokens/s)",
+                ratio=s / s16,
             )
         )
     return rows

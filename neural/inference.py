@@ -97,6 +97,8 @@ class Predictor:
         int8: bool = False,
     ):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        if int8 and self.device.type != "cpu":
+            raise SslangError(f"int8 weights are for decoding on the CPU (torch's int8 kernel), not on {self.device}")
         self.model = model.to(self.device).eval()
         #: the decoder's linear layers hold int8 weights (:mod:`sslang.neural.quantize`)
         self.int8 = int8

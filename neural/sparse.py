@@ -182,39 +182,46 @@ class _SparseConv(torch.autograd.Function):
     ``index_add_``-s into. ``centre`` is the offset that maps every row to itself (submanifold), done
     as a plain matmul without gather or scatter; ``one_each`` says every input row appears in
     exactly one offset (the strided conv), so its gradient is written with ``index_copy_``.
+    Under autocast (``sslang train --precision bf16``) the gathers and products run in autocast's
+    dtype, and the sums over offsets, the output and the gradients in the inputs' (float32).
     """
 
     @staticmethod
     def forward(ctx, features, weight, kmap, n_out, centre, one_each):  # type: ignore[override]
         # weight: (out, K, in), a view of (out, kx, ky, kz, in)
         ctx.kmap, ctx.centre, ctx.one_each = kmap, centre, one_each
+        acc = features.dtype
+        dt = _matmul_dtype(features)
+        ctx.dtypes = (features.dtype, weight.dtype, dt)
+        features, weight = features.to(dt), weight.to(dt)
         ctx.save_for_backward(features, weight)
         if centre is not None:
-            out = features @ weight[:, centre, :].t()
+            out = (features @ weight[:, centre, :].t()).to(acc)
         else:
-            out = features.new_zeros((n_out, weight.shape[0]))
+            out = features.new_zeros((n_out, weight.shape[0]), dtype=acc)
         for k, rows_in, rows_out in kmap:
             if k != centre:
-                out.index_add_(0, rows_out, features.index_select(0, rows_in) @ weight[:, k, :].t())
+                out.index_add_(0, rows_out, (features.index_select(0, rows_in) @ weight[:, k, :].t()).to(acc))
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
         features, weight = ctx.saved_tensors
+        x_dtype, w_dtype, dt = ctx.dtypes
         kmap, centre = ctx.kmap, ctx.centre
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.contiguous().to(dt)
         gx = gw = None
         if need_w:
-            gw = torch.zeros_like(weight)
+            gw = torch.zeros(weight.shape, dtype=w_dtype, device=weight.device)
         if need_x:
             if centre is not None:
-                gx = grad_out @ weight[:, centre, :]
+                gx = (grad_out @ weight[:, centre, :]).to(x_dtype)
             elif ctx.one_each:
-                gx = features.new_empty(features.shape)
+                gx = features.new_empty(features.shape, dtype=x_dtype)
             else:
-                gx = features.new_zeros(features.shape)
+                gx = features.new_zeros(features.shape, dtype=x_dtype)
         for k, rows_in, rows_out in kmap:
             if k == centre:
                 if need_w:
@@ -225,10 +232,16 @@ class _SparseConv(torch.autograd.Function):
                 gw[:, k, :] = g.t() @ features.index_select(0, rows_in)
             if need_x:
                 if ctx.one_each:
-                    gx.index_copy_(0, rows_in, g @ weight[:, k, :])
+                    gx.index_copy_(0, rows_in, (g @ weight[:, k, :]).to(x_dtype))
                 else:
-                    gx.index_add_(0, rows_in, g @ weight[:, k, :])
+                    gx.index_add_(0, rows_in, (g @ weight[:, k, :]).to(x_dtype))
         return gx, gw, None, None, None, None
+
+
+def _matmul_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype the convolution multiplies in: autocast's, when it is on for ``x``'s device."""
+    dev = x.device.type
+    return torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
 
 
 def _apply(

@@ -98,6 +98,13 @@ class Recipe:
         },
     )
     seed: int = field(default=0, metadata={"help": "Seed (initialisation, data order, augmentation)."})
+    precision: str = field(
+        default="fp32",
+        metadata={
+            "help": "Arithmetic of the training forward pass: fp32, or bf16 (autocast: matrix products in "
+            "bfloat16, weights, gradients and optimizer state in float32)."
+        },
+    )
     order: str = field(
         default="canonical",
         metadata={"help": "Entity order of the targets: canonical (the release's: by their points) or file."},
@@ -118,6 +125,9 @@ class Recipe:
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+
+#: ``Recipe.precision``: float32 throughout, or bfloat16 autocast in the forward pass
+PRECISIONS = ("fp32", "bf16")
 
 #: (flag, recipe field, python type, repeatable): the flags of ``sslang train`` and of
 #: ``python -m sslang.neural.train``, generated from :class:`Recipe`.
@@ -204,6 +214,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     except (ValueError, TypeError) as e:
         check(False, "model", f"model config: {e}")
     check(r.order in ORDERS, "order", f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
+    check(r.precision in PRECISIONS, "precision", f"precision must be fp32 or bf16 (got {r.precision!r})")
     check(
         r.augment in ("auto", "any", "quarter", "none"),
         "augment",
@@ -439,19 +450,14 @@ def validate(
             "within_10cm": float((e <= 0.1).float().mean()),
         }
         # Per command too: a class that lags (openings behind walls) shows here before in its F1.
-        command_of = torch.full((tok.n_slots,), -1, dtype=torch.int64)
-        names = sorted(tok.fields)
-        for c, name in enumerate(names):
-            for f in tok.fields[name]:
-                command_of[f.slot] = c
-        cmd = command_of[torch.cat(error_slots)]
+        cmd = real.command.cpu()[torch.cat(error_slots)]
         out["val_value_error_by_command"] = {
             name: {
                 "mean": float(e[cmd == c].mean()),
                 "within_10cm": float((e[cmd == c] <= 0.1).float().mean()),
                 "values": int((cmd == c).sum()),
             }
-            for c, name in enumerate(names)
+            for c, name in enumerate(real.commands)
             if (cmd == c).any()
         }
     k = min(recipe.val_scenes, len(dataset))
@@ -708,7 +714,8 @@ def train(
         batch = collate([train_set[i] for i in mine], tok.pad, tok.pad_slot).to(d.device)
         for g in opt.param_groups:
             g["lr"] = lr_at(recipe, step)
-        loss_sum, n_local, ce_sum = _loss_sum(net, batch, real, recipe.distance_loss)
+        with torch.autocast(d.device.type, dtype=torch.bfloat16, enabled=recipe.precision == "bf16"):
+            loss_sum, n_local, ce_sum = _loss_sum(net, batch, real, recipe.distance_loss)
         n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
         (loss_sum * (d.world / n_global)).backward()
         if recipe.clip > 0:
@@ -784,11 +791,15 @@ class RealSlots:
         self.offset = int(getattr(tokenizer, "value_offset", tokenizer.vocab_size))
         self.width = tokenizer.vocab_size - self.offset
         res, size = torch.zeros(n), torch.zeros(n, dtype=torch.int64)
-        for fs in tokenizer.fields.values():
-            for f in fs:
+        #: the commands, sorted, and per slot the index of its command (-1: not a field's slot)
+        self.commands = sorted(tokenizer.fields)
+        command = torch.full((n,), -1, dtype=torch.int64)
+        for c, name in enumerate(self.commands):
+            for f in tokenizer.fields[name]:
+                command[f.slot] = c
                 if f.kind == "real" and f.first_token == self.offset and isinstance(f.param.type, Real):
                     res[f.slot], size[f.slot] = f.param.type.resolution, f.size
-        self.resolution, self.size = res.to(device), size.to(device)
+        self.resolution, self.size, self.command = res.to(device), size.to(device), command.to(device)
 
     def select(self, slots: torch.Tensor) -> torch.Tensor:
         """The positions (a bool mask) whose slot is real-valued."""

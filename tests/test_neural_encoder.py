@@ -183,3 +183,28 @@ def test_group_norm_gradcheck_float64():
         return torch.func.functional_call(scenes, {"norm.weight": weight, "norm.bias": bias}, (x,))
 
     assert torch.autograd.gradcheck(g, (f, w, b), eps=1e-6, atol=1e-6)
+
+
+def test_under_bf16_autocast_the_products_are_bf16_and_the_rest_float32():
+    # Training with --precision bf16: each kernel offset's matrix product runs in bfloat16, the
+    # sums over offsets, the outputs and the gradients stay float32 (the parameters' dtype).
+    torch.manual_seed(5)
+    coords = _grid(8, batch=2)
+    coords = coords[torch.rand(len(coords)) < 0.4]
+    feats = torch.randn(len(coords), 16, requires_grad=True)
+    subm, down = SubmanifoldConv3d(16, 32, 3), StridedConv3d(32, 16)
+
+    def run(bf16: bool):
+        feats.grad = subm.weight.grad = down.weight.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = down(subm(SparseTensor.from_coords(coords, feats))).features
+        (y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        return y.detach(), [t.grad.clone() for t in (feats, subm.weight, down.weight)]
+
+    ref, ref_grads = run(False)
+    y, grads = run(True)
+    assert y.dtype == torch.float32 and all(g.dtype == torch.float32 for g in grads)
+    assert not torch.equal(y, ref)  # it did multiply in bfloat16
+    assert float((y - ref).norm() / ref.norm()) < 1e-2
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert float((g - r).norm() / r.norm()) < 2e-2

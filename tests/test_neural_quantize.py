@@ -88,3 +88,6 @@ def test_predict_int8_writes_valid_scenes_and_says_so(tmp_path):
         text = (out / f"{name}.txt").read_text()
         assert text.startswith("# predicted by sslang predict: tiny.safetensors (step 1), greedy, int8 decoder")
         assert len(lang.read_file(out / f"{name}.txt")) > 0
+    # on another device the int8 kernel does not run: refused, not silently slow
+    r = CliRunner().invoke(main, [str(a) for a in [*args[:-1], "--device", "cuda", "--force", "-q"]])
+    assert r.exit_code == 1 and "int8 weights are for decoding on the CPU" in r.output, r.output

@@ -98,6 +98,7 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         ('steps = 5\n[model]\npreset = "huge"\n', ":3:1: error: unknown model preset 'huge'"),
         ("[model]\nd_model = 100\nn_heads = 3\n", ":1:1: error: model config: d_model 100 must be a multiple"),
         ("steps = [\n", ": error: not a valid recipe ("),
+        ('precision = "fp16"\n', ":1:1: error: precision must be fp32 or bf16 (got 'fp16')"),
     ],
 )
 def test_a_bad_recipe_file_is_a_located_error_not_a_traceback(tmp_path, text, message):
@@ -156,6 +157,19 @@ def test_the_distance_term_trains_and_resumes_bit_for_bit(rooms, tmp_path):
     with pytest.raises(SslangError, match="the ase profile has none"):
         train(_recipe(rooms, tmp_path / "c", distance_loss=1.0, profile="ase"), progress=False)
     assert not (tmp_path / "c").exists()  # refused before its run folder was made
+
+
+def test_bf16_training_differs_from_fp32_and_resumes_bit_for_bit(rooms, tmp_path):
+    train(_recipe(rooms, tmp_path / "a", precision="bf16"), progress=False)
+    r = _recipe(rooms, tmp_path / "b", precision="bf16")
+    train(r, progress=False, stop_after=6)
+    train(r, resume=True, progress=False)
+    a, b = _weights(tmp_path / "a" / "model.safetensors"), _weights(tmp_path / "b" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert all(v.dtype == torch.float32 for v in a.values())  # the weights stay float32
+    plain = _weights(_plain_run(rooms, tmp_path))
+    assert not all(torch.equal(a[k], plain[k]) for k in a)  # the products did run in bfloat16
+    assert read_metadata(tmp_path / "a" / "model.safetensors")["train_args"]["precision"] == "bf16"
 
 
 def test_validation_breaks_the_value_error_down_by_command(rooms, tmp_path):
