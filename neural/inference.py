@@ -85,7 +85,8 @@ def voxel_batch(voxel_sets: Sequence[Voxels]) -> VoxelBatch:
 
 
 class Predictor:
-    """A trained model with its language, ready to turn point clouds into scenes."""
+    """A trained model with its language, ready to turn point clouds into scenes. ``int8=True``
+    replaces the model's decoder layers by int8 ones, in place (:mod:`sslang.neural.quantize`; CPU only)."""
 
     def __init__(
         self,

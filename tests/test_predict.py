@@ -267,7 +267,9 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
 
     path = _shipped()
     shipped = importlib.resources.files("sslang.neural") / "shipped"
-    stages = {name: recipe_from(str(shipped / f"{name}.toml")) for name in ("rooms", "ase", "ase2", "ase3", "small")}
+    stages = {
+        name: recipe_from(str(shipped / f"{name}.toml")) for name in ("rooms", "ase", "ase2", "ase3", "ase4", "small")
+    }
     meta = read_metadata(path)
     last = stages["small"]
     assert PRESETS[last.model].as_dict() == meta["config"]
