@@ -6,10 +6,10 @@ Rows (see benchmarks/run.py):
   is benchmark-only, installed by hand without its dependencies (they would pull a CUDA torch):
   ``pip install --no-deps spconv cumm pccm ccimport pybind11 fire portalocker ninja``. Its CPU
   backward is patched here with ``spconv.pytorch.ops.get_current_stream = lambda: 0``; without it
-  the row says so. spconv 2.3.8's
-  CPU build is not deterministic with 2 threads at this size (two runs of one SubMConv3d on the same
-  70k voxels differ by up to 3.4 on a few rows; ours is bit-stable and matches a brute-force sum
-  there), so the "max |difference|" row can be far from 0: compare with OMP_NUM_THREADS=1 (0.0 at 22k);
+  the row says so. spconv 2.3.8's CPU build is not deterministic with 2 threads at this size (two
+  runs of one SubMConv3d on the same 70k voxels differ by up to 3.4 on a few rows; ours is
+  bit-stable and matches a brute-force sum there), so the "max |difference|" row can be far from 0:
+  compare with OMP_NUM_THREADS=1 (0.0 at 22k);
 - the same with ``train --precision bf16``'s autocast (bfloat16 products) against float32;
 - decoder training tokens/s (teacher forcing, forward+backward) for ``small`` and ``paper``, in
   float32 and with bfloat16 products;

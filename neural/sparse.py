@@ -190,18 +190,17 @@ class _SparseConv(torch.autograd.Function):
     def forward(ctx, features, weight, kmap, n_out, centre, one_each):  # type: ignore[override]
         # weight: (out, K, in), a view of (out, kx, ky, kz, in)
         ctx.kmap, ctx.centre, ctx.one_each = kmap, centre, one_each
-        acc = features.dtype
-        dt = _matmul_dtype(features)
-        ctx.dtypes = (features.dtype, weight.dtype, dt)
+        x_dtype, dt = features.dtype, _matmul_dtype(features)
+        ctx.dtypes = (x_dtype, weight.dtype, dt)
         features, weight = features.to(dt), weight.to(dt)
         ctx.save_for_backward(features, weight)
         if centre is not None:
-            out = (features @ weight[:, centre, :].t()).to(acc)
+            out = (features @ weight[:, centre, :].t()).to(x_dtype)
         else:
-            out = features.new_zeros((n_out, weight.shape[0]), dtype=acc)
+            out = features.new_zeros((n_out, weight.shape[0]), dtype=x_dtype)
         for k, rows_in, rows_out in kmap:
             if k != centre:
-                out.index_add_(0, rows_out, (features.index_select(0, rows_in) @ weight[:, k, :].t()).to(acc))
+                out.index_add_(0, rows_out, (features.index_select(0, rows_in) @ weight[:, k, :].t()).to(x_dtype))
         return out
 
     @staticmethod

@@ -214,7 +214,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     except (ValueError, TypeError) as e:
         check(False, "model", f"model config: {e}")
     check(r.order in ORDERS, "order", f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
-    check(r.precision in PRECISIONS, "precision", f"precision must be fp32 or bf16 (got {r.precision!r})")
+    check(r.precision in PRECISIONS, "precision", f"precision must be {' or '.join(PRECISIONS)} (got {r.precision!r})")
     check(
         r.augment in ("auto", "any", "quarter", "none"),
         "augment",
