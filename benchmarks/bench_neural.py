@@ -17,6 +17,10 @@ Rows (see benchmarks/run.py):
   ``small`` and ``paper``, and the time a ``paper`` decoder takes to write a 500-token scene
   (goal ≤ 2 s; cache ≥ 5× faster than recomputing at 500 tokens), and with int8 weights in its
   linear layers (``predict --int8``) against float32;
+- the int8 ``paper`` decoder in the real decode loop (``sslang.decoding.decode``: the mask, KV
+  cache) writing a given 500-token program (a synthetic apartment's, walls to boxes; its token at
+  each position gets +1000 on the untrained model's logits, as a model that writes it would),
+  with 6 tokens drafted a call (``predict --draft``) against none, alternating, best of two each;
 - training throughput (scenes/s) of ``small``: one process against 2-process DDP (gloo, torchrun).
 
 Torch uses its default thread count (2 here); ``torch.compile`` is not used (slower on this CPU).
@@ -38,7 +42,8 @@ import numpy as np
 import torch
 
 from sslang import load_language
-from sslang.neural.model import PRESETS, build_model
+from sslang.decoding import decode
+from sslang.neural.model import DRAFT, PRESETS, build_model
 from sslang.neural.quantize import quantize_int8
 from sslang.neural.sparse import SparseTensor
 from sslang.voxels import voxelize
@@ -270,13 +275,80 @@ def _generate(dec, memory, mask, n: int, cache: bool) -> float:
     return time.perf_counter() - t0
 
 
+class _Replay:
+    """A step function that writes ``program``: the model runs as usual (same cost), and the
+    program's token at each position gets +1000 on its logits."""
+
+    def __init__(self, inner: Any, program: np.ndarray):
+        self.inner, self.program = inner, torch.as_tensor(program, dtype=torch.long)
+        self.calls = 0
+
+    def verify(self, tokens: torch.Tensor, slots: torch.Tensor, cache: Any, n: int):
+        z, cache = self.inner.verify(tokens, slots, cache, n)
+        t = tokens.shape[1]
+        for j, p in enumerate(range(t - n + 1, t + 1)):  # the logits at j are of position p's token
+            if p < len(self.program):
+                z[:, j, self.program[p]] += 1000.0
+        return z, cache
+
+    def __call__(self, tokens: torch.Tensor, slots: torch.Tensor, cache: Any):
+        z, cache = self.verify(tokens, slots, cache, 1)
+        return z[:, 0], cache
+
+    def rewind(self, cache: Any, length: int) -> Any:
+        return self.inner.rewind(cache, length)
+
+
+def _apartment_program(tok: Any) -> np.ndarray:
+    """The native tokens of a synthetic apartment (``sslang synth --style apartment``: 1404 tokens)."""
+    from sslang.synth.styles import get_style, make_scene
+
+    made = make_scene(get_style("apartment"), tok.language, 0, 0, points=False)
+    return tok.tokenize(made.target.canonical()).tokens
+
+
+def _drafted_rows(model: Any, memory: torch.Tensor, mask: torch.Tensor, n: int) -> list[dict[str, Any]]:
+    """The int8 paper decoder writing the first ``n`` tokens of a program, with drafts and without."""
+    from sslang.automaton import build_automaton
+
+    lang = load_language()
+    auto, tok = build_automaton(lang, "native"), lang.tokenizer("native")
+    program = _apartment_program(tok)
+    int8 = copy.deepcopy(model)
+    quantize_int8(int8.decoder)
+    seconds: dict[int, float] = {0: float("inf"), DRAFT: float("inf")}
+    calls, same = {}, []
+    with torch.no_grad():
+        for draft in (0, DRAFT, 0, DRAFT):
+            step = _Replay(int8.step_function(memory, mask), program)
+            t0 = time.perf_counter()
+            out = decode(step, auto, 1, max_length=n, draft=draft)
+            seconds[draft] = min(seconds[draft], time.perf_counter() - t0)
+            calls[draft] = out.model_calls
+            same.append(out.tokens[0])
+    written = len(same[0])
+    kept = sum(int(np.array_equal(a, same[0])) for a in same)
+    return [
+        dict(
+            benchmark=f"paper decoder, int8, {DRAFT} tokens drafted a call, writes a {written}-token program",
+            metric=f"time ({calls[0] / calls[DRAFT]:.2f}x fewer model calls: {calls[DRAFT]} against {calls[0]}; "
+            f"same tokens {kept}/{len(same)})",
+            value=seconds[DRAFT],
+            unit="s",
+            baseline=f"no drafts: {seconds[0]:.2f} s; goal 2 s",
+            ratio=seconds[0] / seconds[DRAFT],
+        )
+    ]
+
+
 def _generation_rows(quick: bool) -> list[dict[str, Any]]:
     rows = []
     tok = load_language().tokenizer("native")
     n = 100 if quick else 500
     for name in ("small",) if quick else ("small", "paper"):
         torch.manual_seed(0)
-        dec = build_model(PRESETS[name], tok).decoder.eval()
+        model = build_model(PRESETS[name], tok).eval()
+        dec = model.decoder
         d = PRESETS[name].d_model
         for b in (1, 16):
             memory, mask = torch.randn(b, 256, d), torch.ones(b, 256, dtype=torch.bool)
@@ -320,6 +392,7 @@ def _generation_rows(quick: bool) -> list[dict[str, Any]]:
                         ratio=t_cache / t_int8,
                     )
                 )
+                rows.extend(_drafted_rows(model, memory, mask, n))
             rows.append(row)
     return rows
 

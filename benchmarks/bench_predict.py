@@ -2,11 +2,14 @@
 
 Rows (see benchmarks/run.py):
 - per ASE-size scene, end to end (read the points, filter, voxelize, encode, decode, write the
-  text), batch 1, greedy: sslang's loop (KV cache, forced tokens skip the model) against the
-  release's loop on the same weights (batch 1, no cache, the whole prefix re-run every step, the
-  model called for every token). Both run under the same mask and give the same tokens (checked);
+  text), batch 1, greedy: sslang's loop (KV cache, forced tokens skip the model, 6 tokens drafted
+  ahead of each call, as ``sslang predict`` does) against the release's loop on the same weights
+  (batch 1, no cache, the whole prefix re-run every step, the model called for every token). Both
+  run under the same mask and give the same tokens (checked);
 - the decode alone, both ways, and the time common to both (read, voxelize, encode), which bounds
   the end-to-end ratio;
+- drafting: the decode with drafts against the same loop without (``--draft 0``), alternating
+  which runs first, with the model calls of each;
 - decode throughput at batch 8 (scenes/s, 24 scenes) with continuous batching (a finished scene's
   row takes the next scene), against the same scenes one at a time, and against fixed batches of 8
   (each decoding until its longest scene ends, as ``sslang predict`` did before);
@@ -54,6 +57,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     from sslang.cli.predict import Source, coordinate_reach, load_cloud, scene_text
     from sslang.decoding import GREEDY, decode
     from sslang.neural.inference import Predictor, voxel_batch
+    from sslang.neural.model import DRAFT
 
     # one thread unless OMP_NUM_THREADS says otherwise: on a shared 2-core machine two threads spin
     threads = int(os.environ.get("OMP_NUM_THREADS", "1"))
@@ -77,6 +81,8 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         (out_dir / f"{folder.name}.txt").write_text(scene_text(p.scene, p.entity_logprobs))
         return time.perf_counter() - t0, p.tokens
 
+    drafted: list[tuple[float, float, int, int, bool]] = []  # (drafted s, plain s, calls each, same)
+
     @torch.no_grad()
     def release(folder: Path) -> tuple[float, np.ndarray, float, float, float]:
         t0 = time.perf_counter()
@@ -92,11 +98,17 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         scene = auto.tokenizer.detokenize(dec.tokens[0], tuple(v.origin))
         (out_dir / f"{folder.name}.release.txt").write_text(scene_text(scene, dec.entity_logprobs[0]))
         total = time.perf_counter() - t0
-        # sslang's decode alone, on the same encoding, off the release's clock
-        t1 = time.perf_counter()
-        step = model.step_function(memory, mask, use_cache=True)
-        decode(step, auto, 1, max_length=length, sampling=GREEDY, skip_forced=True, origin=[tuple(v.origin)])
-        return total, dec.tokens[0], common, release_decode, time.perf_counter() - t1
+        # sslang's decode alone, on the same encoding, off the release's clock: with drafts and
+        # without, alternating which runs first (this machine drifts within seconds).
+        timed = {}
+        for draft in (DRAFT, 0) if len(drafted) % 2 == 0 else (0, DRAFT):
+            t1 = time.perf_counter()
+            step = model.step_function(memory, mask, use_cache=True)
+            d = decode(step, auto, 1, max_length=length, origin=[tuple(v.origin)], draft=draft)
+            timed[draft] = (time.perf_counter() - t1, d)
+        (td, dd), (tp, dp) = timed[DRAFT], timed[0]
+        drafted.append((td, tp, dd.model_calls, dp.model_calls, np.array_equal(dd.tokens[0], dp.tokens[0])))
+        return total, dec.tokens[0], common, release_decode, td
 
     ours(folders[0])  # warm-up (tables, allocator)
     t_ours, t_rel, same, lengths = [], [], 0, []
@@ -135,6 +147,19 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
             "unit": "s",
             "baseline": f"release loop: {mdr:.3g} s",
             "ratio": mdr / mdo,
+        }
+    )
+
+    td, tp, cd, cp = (float(np.sum([x[i] for x in drafted])) for i in range(4))
+    rows.append(
+        {
+            "benchmark": f"decode alone, batch 1, {DRAFT} tokens drafted a call",
+            "metric": f"s a scene ({cp / cd:.2f}x fewer model calls: {cd / len(drafted):.0f} against "
+            f"{cp / len(drafted):.0f}; same tokens {sum(x[4] for x in drafted)}/{len(drafted)})",
+            "value": td / len(drafted),
+            "unit": "s",
+            "baseline": f"no drafts (--draft 0): {tp / len(drafted):.3g} s",
+            "ratio": tp / td,
         }
     )
 

@@ -46,7 +46,7 @@ from sslang.scene import Scene
 from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
-from .model import SceneScriptModel, VoxelBatch
+from .model import DRAFT, SceneScriptModel, VoxelBatch
 from .quantize import quantize_int8
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
@@ -156,6 +156,7 @@ class Predictor:
         prefix: Scene | Sequence[Scene | None] | None = None,
         beam: int = 1,
         samples: int = 1,
+        draft: int = DRAFT,
     ) -> list[Prediction]:
         """Decode one scene per cloud, ``batch_size`` clouds at a time; scenes in world coordinates.
 
@@ -165,7 +166,9 @@ class Predictor:
         first in the result (``prefix_entities`` of them), in the model's :attr:`target_order`.
         ``beam`` > 1 is beam search (greedy only). ``samples`` > 1 draws that many sequences per
         cloud (one encoding) and keeps the one of the highest mean token log-probability. Otherwise,
-        with more than one cloud, the batch is continuous (:meth:`predict_stream`).
+        with more than one cloud, the batch is continuous (:meth:`predict_stream`). ``draft``: tokens
+        drafted ahead of each decoder call and checked in it (the same scenes in fewer calls; 0 = off),
+        where a scene decodes alone (``batch_size`` 1).
         """
         if samples < 1:
             raise SslangError(f"samples must be >= 1, got {samples}")
@@ -200,6 +203,7 @@ class Predictor:
                     prefix=None if prefixes is None else prefixes[a : a + batch_size],
                     beam=beam,
                     encoded=encoded,
+                    draft=draft,
                 )
                 for i, v in enumerate(voxels):
                     lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
@@ -227,12 +231,14 @@ class Predictor:
         max_tokens: int | None = None,
         seed: int = 0,
         batch_size: int = 8,
+        draft: int = DRAFT,
     ) -> Iterator[tuple[int, Prediction]]:
         """Decode a stream of clouds (each an (N, 3) array, or (cloud, prefix Scene or None)) with
         continuous batching: ``batch_size`` scenes decode together, and the moment one ends the next
         cloud is drawn from ``items``, voxelized, encoded and started in its row
         (:func:`sslang.decoding.decode_stream`). Yields ``(k, prediction)`` for the ``k``-th cloud
-        as each ends, not in input order; a sample depends only on ``seed + k``.
+        as each ends, not in input order; a sample depends only on ``seed + k``. With ``batch_size``
+        1 each cloud is decoded alone, with ``draft`` (see :meth:`predict`).
 
         >>> from sslang import load_language
         >>> from sslang.neural.model import build_model
@@ -247,7 +253,13 @@ class Predictor:
             for k, item in enumerate(items):
                 points, prefix = _cloud_and_prefix(item)
                 [p] = self.predict(
-                    [points], sampling=sampling, max_tokens=max_tokens, seed=seed + k, batch_size=1, prefix=[prefix]
+                    [points],
+                    sampling=sampling,
+                    max_tokens=max_tokens,
+                    seed=seed + k,
+                    batch_size=1,
+                    prefix=[prefix],
+                    draft=draft,
                 )
                 yield k, p
             return

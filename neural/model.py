@@ -40,6 +40,7 @@ if TYPE_CHECKING:
     from sslang.tokenizer import Tokenizer
 
 __all__ = [
+    "DRAFT",
     "PRESETS",
     "ModelConfig",
     "RowDecoding",
@@ -96,6 +97,11 @@ def config_from_dict(d: dict[str, Any]) -> ModelConfig:
         d["enc_channels"] = tuple(int(c) for c in d["enc_channels"])
     return ModelConfig(**d)
 
+
+#: Tokens drafted ahead of each decoder call by default (``decode``'s ``draft``; a batch of one scene):
+#: the fastest of 2-8 for the shipped model on this 2-core CPU, where a call of 7 positions costs about
+#: 1.7 calls of one and keeps 2.3 tokens on average (benchmarks/bench_predict.py).
+DRAFT = 6
 
 #: Named sizes. ``small`` is sized for training on a 2-core CPU in about an hour (≈2.5M parameters):
 #: on that machine the number of optimizer steps, not the width, limits what a model learns.
@@ -193,7 +199,8 @@ class SceneScriptModel(nn.Module):
         ``memory`` holds one row per scene or one per sequence: with ``k`` times more sequences than
         scenes (beam search: scene ``i``'s beams are rows ``i * k`` to ``i * k + k - 1``), each scene's
         memory is repeated for its ``k`` rows. The cache reorders itself for beam search
-        (:meth:`KVCache.reorder`), so no ``reorder_cache`` is needed.
+        (:meth:`KVCache.reorder`), so no ``reorder_cache`` is needed. Both kinds also have the
+        ``verify`` and ``rewind`` of ``decode``'s ``draft`` (drafted tokens checked in one call).
         """
         decoder = self.decoder
 
@@ -206,18 +213,7 @@ class SceneScriptModel(nn.Module):
             scene = torch.arange(memory.shape[0], device=memory.device).repeat_interleave(k)
             return memory[scene], mask[scene], scene
 
-        def cached(tokens: torch.Tensor, slots: torch.Tensor, cache: KVCache | None):
-            if cache is None:
-                mem, msk, scene = rows_for(tokens.shape[0])
-                cache = decoder.new_cache(mem, msk, memory_rows=scene)
-            logits = decoder.step(tokens[:, cache.length :], slots[:, cache.length :], cache)
-            return logits[:, -1], cache
-
-        def recompute(tokens: torch.Tensor, slots: torch.Tensor, cache: object):
-            mem, msk, _ = rows_for(tokens.shape[0])
-            return decoder(tokens, slots, mem, msk)[:, -1], cache
-
-        return cached if use_cache else recompute
+        return _CachedStep(decoder, rows_for) if use_cache else _Recompute(decoder, rows_for)
 
     def row_model(self, rows: int) -> RowDecoding:
         """The model as a :class:`~sslang.decoding.RowModel` on ``rows`` rows, for
@@ -240,6 +236,7 @@ class SceneScriptModel(nn.Module):
         beam: int = 1,
         use_cache: bool = True,
         encoded: tuple[torch.Tensor, torch.Tensor] | None = None,
+        draft: int = DRAFT,
     ) -> Decoded:
         """Constrained decoding of one scene per voxel set (:func:`sslang.decoding.decode`).
 
@@ -250,7 +247,9 @@ class SceneScriptModel(nn.Module):
         for all or one per scene) is completed rather than decoded from nothing; ``beam`` > 1 is
         beam search (greedy only), with the KV cache reordered between steps. With the cache, finished
         scenes leave the batch (``decode(compact=True)``). ``encoded``: :meth:`encode`'s result for
-        ``voxels`` when already computed (several samples of one batch).
+        ``voxels`` when already computed (several samples of one batch). ``draft``: tokens drafted
+        ahead of each model call and checked in it (``decode``'s ``draft``: the same tokens in fewer
+        calls; 0 = off), for a batch of one scene (not with beam search).
         """
         auto = (
             language_or_automaton
@@ -274,7 +273,61 @@ class SceneScriptModel(nn.Module):
             prefix=prefix,
             beam=beam,
             compact=use_cache,
+            # Drafts pay for one sequence: with more rows a call keeps only the drafts all rows
+            # agree on, and costs more per position (measured 1.3-1.6x slower at 2-8 rows).
+            draft=draft if beam == 1 and voxels.batch_size == 1 else 0,
         )
+
+
+class _CachedStep:
+    """:meth:`SceneScriptModel.step_function` with the KV cache: each call runs the positions the
+    cache has not seen; ``verify`` returns the logits after each of the last ``n`` of them, and
+    ``rewind`` forgets positions (a rejected draft), which the next call then runs again."""
+
+    def __init__(self, decoder: Decoder, rows_for: Any):
+        self.decoder, self.rows_for = decoder, rows_for
+
+    def _run(self, tokens: torch.Tensor, slots: torch.Tensor, cache: KVCache | None) -> tuple[torch.Tensor, KVCache]:
+        if cache is None:
+            mem, msk, scene = self.rows_for(tokens.shape[0])
+            cache = self.decoder.new_cache(mem, msk, memory_rows=scene)
+        return self.decoder.step(tokens[:, cache.length :], slots[:, cache.length :], cache), cache
+
+    def __call__(self, tokens: torch.Tensor, slots: torch.Tensor, cache: KVCache | None):
+        logits, cache = self._run(tokens, slots, cache)
+        return logits[:, -1], cache
+
+    def verify(self, tokens: torch.Tensor, slots: torch.Tensor, cache: KVCache | None, n: int):
+        logits, cache = self._run(tokens, slots, cache)
+        if logits.shape[1] < n:
+            raise ValueError(f"{n} positions asked for, {logits.shape[1]} run")
+        return logits[:, -n:], cache
+
+    @staticmethod
+    def rewind(cache: KVCache, length: int) -> KVCache:
+        if not 0 <= length <= cache.length:
+            raise ValueError(f"cannot rewind a cache of {cache.length} positions to {length}")
+        cache.length = length  # the buffers keep the rest, overwritten by the next call
+        return cache
+
+
+class _Recompute:
+    """:meth:`SceneScriptModel.step_function` without a cache (the release's loop): every call runs
+    the whole prefix."""
+
+    def __init__(self, decoder: Decoder, rows_for: Any):
+        self.decoder, self.rows_for = decoder, rows_for
+
+    def __call__(self, tokens: torch.Tensor, slots: torch.Tensor, cache: object):
+        return self.verify(tokens, slots, cache, 1)[0][:, 0], cache
+
+    def verify(self, tokens: torch.Tensor, slots: torch.Tensor, cache: object, n: int):
+        mem, msk, _ = self.rows_for(tokens.shape[0])
+        return self.decoder(tokens, slots, mem, msk)[:, -n:], cache
+
+    @staticmethod
+    def rewind(cache: object, length: int) -> object:
+        return cache
 
 
 class RowDecoding:

@@ -312,7 +312,29 @@ class Automaton:
         done = np.zeros(n, dtype=bool)
         done[[self.stop_state, self.pad_state, self.reject]] = True
         self.done = _readonly(done)
+        self.draft_class, self.draft_classes = self._draft_classes()
         self._build_rows(edges, dist)
+
+    def _draft_classes(self) -> tuple[np.ndarray, tuple[str, ...]]:
+        """Per state, the class of the token it expects, for drafting (:func:`sslang.decoding.decode`'s
+        ``draft``): every coordinate of one axis shares a class (a wall starts where the last one
+        ended, an axis-aligned wall keeps one coordinate), any other field is its own, and so are
+        the choice of a command and the choice of PART or STOP. -1: nothing to draft (finished)."""
+        names: dict[str, int] = {}
+        out = np.full(len(self.states), -1, dtype=np.int64)
+        for s, info in enumerate(self.states):
+            f = info.expects
+            if f is not None:
+                axis = getattr(f.param.type, "axis", "") if f.param is not None else ""
+                name = f"axis {axis}" if axis else f"{f.command}.{f.key}"
+            elif info.kind == PART:
+                name = "command"
+            elif info.kind in (START, FIELD):
+                name = "part or stop"
+            else:
+                continue
+            out[s] = names.setdefault(name, len(names))
+        return _readonly(out), tuple(names)
 
     def _too_many_states(self) -> None:
         flagged = ", ".join(self._flag_bit) or "none"
@@ -1104,6 +1126,16 @@ class BatchState:
         bias.take(self.row(), 0, out, "clip")
         return np.add(out, logits, out=out)
 
+    def apply_rows(self, logits: Any, rows: Any) -> Any:
+        """``logits`` [..., V] masked by the mask rows ``rows`` [...] (:meth:`row`'s values, kept from
+        earlier states: a drafting loop masks the positions it drafted in one call); a new array."""
+        bias = self._bias
+        if logits.dtype != bias.dtype:
+            bias = self._bias_as(logits.dtype)
+        if self.tables.torch is not None:
+            return bias.index_select(0, rows.reshape(-1)).view(logits.shape).add_(logits)
+        return bias[np.asarray(rows).reshape(-1)].reshape(logits.shape) + logits
+
     def _empty_like(self, logits: Any) -> Any:
         if self.tables.torch is not None:
             return logits.new_empty(logits.shape)
@@ -1160,6 +1192,31 @@ class BatchState:
     def forced(self) -> Any:
         """The only allowed token of each sequence, or -1 where there is a choice."""
         return self._forced[self.row()]
+
+    def allows(self, tokens: Any) -> Any:
+        """Whether each sequence's grammar allows its token now ([B] bool; a token outside the
+        vocabulary, such as -1, is not allowed)."""
+        v = self.automaton.vocab_size
+        t = self.tables
+        if t.torch is not None:
+            ok = (tokens >= 0) & (tokens < v)
+            return self._allowed[self.row(), tokens.clamp(0, v - 1)] & ok
+        tokens = np.asarray(tokens)
+        ok = (tokens >= 0) & (tokens < v)
+        return self._allowed[self.row(), np.clip(tokens, 0, v - 1)] & ok
+
+    def snapshot(self) -> Any:
+        """A copy of every sequence's registers (state, budget, counts), for :meth:`restore`: a
+        loop that advances along tokens it may take back (drafting) saves and restores them."""
+        return self._regs.clone() if self.tables.torch is not None else self._regs.copy()
+
+    def restore(self, snapshot: Any) -> None:
+        """Go back to a :meth:`snapshot` of this batch (same rows, no reset or reorder since)."""
+        if self.tables.torch is not None:
+            self._regs.copy_(snapshot)
+        else:
+            self._regs[...] = snapshot
+        self._row_valid = False
 
     def advance(self, tokens: Any) -> None:
         """Consume one token per sequence ([B] ints). A token the grammar does not allow in the state (or

@@ -24,6 +24,12 @@ rest is decoded after it, conditioned on it), the ``origin`` the scene is detoke
 mask then allows only coordinates that land inside the declared ranges), and ``beam`` (beam
 search, :func:`beam_search`). Its result has one log-probability per entity, a confidence.
 
+With ``draft=N`` (and a step function that has ``verify`` and ``rewind``), the loop drafts the next
+N tokens along the grammar before each call, from what each row wrote before (a coordinate repeats
+the last one of its axis, a height the last height), the model scores all of them in that one call,
+and the drafts are kept up to the first that differs from the token picked there: speculative
+decoding without a second model, with the tokens of the plain loop.
+
 For a loop of your own, the per-step API is :class:`~sslang.automaton.BatchState` (``start``,
 ``apply``, ``validate``, ``advance``, ``slots``, ``reset``, ``reorder``), :func:`choose` and
 :func:`filter_logits`; :class:`sslang.hf.SceneLogitsProcessor` adapts it to Hugging Face ``generate``.
@@ -225,6 +231,7 @@ def decode(
     reorder_cache: ReorderCache | None = None,
     check_every: int = 16,
     compact: bool = False,
+    draft: int = 0,
 ) -> Decoded:
     """Decode ``batch_size`` scenes with ``step`` under ``automaton``; see the module docstring.
 
@@ -254,7 +261,23 @@ def decode(
     ``reorder_cache(cache, kept)`` (default: as in :func:`beam_search`, where an object's
     ``reorder`` must accept fewer rows). The outputs are the same; a batch of scenes of different
     lengths then costs about the sum of their lengths instead of the longest one times the batch.
+
+    ``draft`` > 0 drafts up to that many tokens ahead of each model call and checks them all in
+    that one call (speculative decoding without a second model): the draft of a position is the
+    token its row took last in the same class (:attr:`~sslang.automaton.Automaton.draft_class`:
+    a coordinate repeats the last one of its axis, as where a wall starts at the last one's end,
+    a height repeats the last height), or the grammar's only token. The model scores every
+    drafted position at once; the loop then picks each position's token from its masked logits
+    exactly as without drafts (same sampler, the same uniform for that position), keeps the drafts
+    up to the first that differs from the pick in some row, takes that pick, and forgets the rest
+    (``step.rewind``). So the tokens are those of the plain loop, with fewer model calls. It needs
+    a step function with ``verify(tokens, slots, cache, n) -> (logits[B, n, V], cache)``, the
+    next-token logits after each of the last ``n`` positions, and ``rewind(cache, length) ->
+    cache``, which forgets every position from ``length`` on (:meth:`SceneScriptModel.step_function`
+    has both). Not with ``beam``.
     """
+    if draft < 0:
+        raise ValueError(f"draft must be >= 0 (0 = off), got {draft}")
     if beam != 1:
         if beam < 1:
             raise ValueError(f"beam must be >= 1, got {beam}")
@@ -275,6 +298,13 @@ def decode(
     import torch
 
     run = _Run(automaton, batch_size, max_length, device, origin, prefix)
+    if draft:
+        if not (callable(getattr(step, "verify", None)) and callable(getattr(step, "rewind", None))):
+            raise ValueError(
+                "draft needs a step function with verify(tokens, slots, cache, n) and rewind(cache, length), "
+                "such as SceneScriptModel.step_function's"
+            )
+        return _decode_drafted(run, step, draft, sampling, seed, skip_forced, compact, reorder_cache)
     batch, tokens, slots, logprobs = run.batch, run.tokens, run.slots, run.logprobs
     gen = torch.Generator(device=run.device).manual_seed(seed)
     cache: Any = None
@@ -299,6 +329,136 @@ def decode(
             if compact and cache is not None:
                 cache = run.compact(cache, finished, reorder_cache)
     return run.collect(t)
+
+
+def _decode_drafted(
+    run: _Run,
+    step: Any,
+    draft: int,
+    sampling: Sampling,
+    seed: int,
+    skip_forced: bool,
+    compact: bool,
+    reorder_cache: ReorderCache | None,
+) -> Decoded:
+    """:func:`decode` with ``draft``: each model call checks up to ``draft`` drafted tokens.
+
+    The drafts are made along the grammar without a host synchronisation: a row without a draft, or
+    with one the grammar does not allow, is fed PAD (never allowed while a sequence is open, so the
+    pick there differs from it and nothing after it is kept). One call's positions are then masked,
+    picked and compared at once."""
+    import torch
+
+    batch, tokens, slots, logprobs = run.batch, run.tokens, run.slots, run.logprobs
+    rows, dev, tok = len(tokens), run.device, run.automaton.tokenizer
+    gen = torch.Generator(device=dev).manual_seed(seed)
+    drafter = _Drafter(run.automaton, rows, dev)
+    drawn: list[Any] = [None]  # position t's uniforms: the t-th draw, as in the plain loop
+
+    def uniforms(t: int, n: int = 1) -> Any:
+        while len(drawn) < t + n:
+            drawn.append(torch.rand(rows, generator=gen, device=dev))
+        return torch.stack(drawn[t : t + n], dim=1)  # [B, n]
+
+    cache: Any = None
+    t = 1
+    while t < run.width:
+        if bool(batch.finished.all()):
+            break
+        forced = run.forced(t)
+        if skip_forced and bool((forced >= 0).all()):
+            uniforms(t)  # drawn whether used or not
+            tokens[:, t], logprobs[:, t] = forced, 0.0
+            drafter.observe(drafter.classes(batch), forced)
+            batch.advance(forced)
+            slots[:, t] = batch.slots
+            t += 1
+            continue
+        # Draft positions t .. t + k - 1 along the grammar, keeping each position's state, mask row,
+        # forced token and draft class.
+        k = min(draft, run.width - 1 - t)
+        states, mask_rows, forceds, classes = [], [], [], []
+        for j in range(k + 1):
+            states.append(batch.snapshot())
+            mask_rows.append(batch.row().clone())
+            f = forced if j == 0 else run.forced(t + j)
+            forceds.append(f)
+            c = drafter.classes(batch)
+            classes.append(c)
+            if j == k:
+                break
+            d = drafter.propose(c).where(f < 0, f).clamp_(min=tok.pad)
+            tokens[:, t + j] = d
+            drafter.observe(c, d)
+            batch.advance(d)
+            slots[:, t + j] = batch.slots
+        logits, cache = run.verify_step(step, t + k, k + 1, cache)
+        masked = batch.apply_rows(logits, torch.stack(mask_rows, dim=1))  # [B, k + 1, V]
+        f = torch.stack(forceds, dim=1)
+        picks = choose(masked.flatten(0, 1), sampling, uniforms(t, k + 1).flatten()).view(rows, k + 1)
+        picks = picks.where(f < 0, f)
+        lp = torch.log_softmax(masked.float(), dim=-1).gather(2, picks.unsqueeze(2)).squeeze(2)
+        lp = lp.where(f < 0, 0.0)
+        # Kept: the drafts up to the first that some row's pick differs from, then that pick.
+        miss = [*(picks[:, :k] != tokens[:, t : t + k]).any(dim=0).tolist(), True]
+        kept = miss.index(True)
+        if not bool(torch.isfinite(lp[:, : kept + 1]).all()):
+            j = int((~torch.isfinite(lp[:, : kept + 1])).any(dim=0).float().argmax())
+            batch.restore(states[j])
+            _raise_bad(batch, masked[:, j], f[:, j] < 0, t + j)
+        drafter.undo(classes[kept:k])  # what the rejected drafts wrote
+        batch.restore(states[kept])
+        nxt = picks[:, kept]
+        tokens[:, t + kept] = nxt
+        logprobs[:, t : t + kept + 1] = lp[:, : kept + 1]
+        drafter.observe(classes[kept], nxt)
+        batch.advance(nxt)
+        slots[:, t + kept] = batch.slots
+        if kept + 1 < k:  # positions drafted past the first miss: back to PAD
+            tokens[:, t + kept + 1 : t + k] = tok.pad
+            slots[:, t + kept + 1 : t + k] = tok.pad_slot
+        cache = step.rewind(cache, t + kept)
+        t += kept + 1
+        if compact and cache is not None:
+            cache = run.compact(cache, batch.finished, reorder_cache)
+    return run.collect(min(t, run.width - 1))
+
+
+class _Drafter:
+    """The drafts of :func:`decode`'s ``draft``: per row and draft class (the class of the token a
+    state expects, :attr:`~sslang.automaton.Automaton.draft_class`), the token taken last. Writes
+    are logged so that those of rejected drafts can be undone."""
+
+    def __init__(self, automaton: Automaton, rows: int, device: Any):
+        import torch
+
+        n = len(automaton.draft_classes)
+        cls = np.where(automaton.draft_class < 0, n, automaton.draft_class)  # column n: no class
+        self.cls = torch.as_tensor(cls, dtype=torch.long, device=device)
+        self.last = torch.full((rows, n + 1), -1, dtype=torch.long, device=device)
+        self.log: list[Any] = []  # the values overwritten, newest last
+        self.n = n
+
+    def classes(self, batch: BatchState) -> Any:
+        """[B, 1] the draft class of each row's next token."""
+        return self.cls[batch.state].unsqueeze(1)
+
+    def propose(self, classes: Any) -> Any:
+        """[B] each row's draft for its next token (-1: none)."""
+        return self.last.gather(1, classes).squeeze(1)
+
+    def observe(self, classes: Any, tokens: Any) -> None:
+        """Record the tokens taken in these classes."""
+        self.log.append(self.last.gather(1, classes))
+        self.last.scatter_(1, classes, tokens.unsqueeze(1))
+        if len(self.log) > 64:
+            del self.log[:32]
+
+    def undo(self, classes: list[Any]) -> None:
+        """Take back the last ``len(classes)`` observations (made in these classes), newest first."""
+        for c in reversed(classes):
+            self.last.scatter_(1, c, self.log.pop())
+        self.last[:, self.n] = -1
 
 
 def beam_search(
@@ -610,6 +770,27 @@ class _Run:
         if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
             b = self._buffer = torch.empty_like(logits)
         return self.batch.apply(logits, out=b), cache
+
+    def verify_step(self, step: Any, t: int, n: int, cache: Any) -> tuple[Any, Any]:
+        """One model call on the first ``t`` positions that returns the logits after each of the
+        last ``n`` ([B, n, V]; ``decode``'s ``draft``); rows that left the batch get zeros."""
+        rows = self.open_rows
+        if rows is None:
+            logits, cache = step.verify(self.tokens[:, :t], self.slots[:, :t], cache, n)
+        else:
+            part, cache = step.verify(self.tokens[rows, :t], self.slots[rows, :t], cache, n)
+            logits = part.new_zeros((len(self.tokens), *part.shape[1:])).index_copy_(0, rows, part)
+        self.calls += 1
+        return logits, cache
+
+    def buffer_like(self, logits: Any) -> Any:
+        """The reusable buffer of the masked logits, for logits of this shape and dtype."""
+        import torch
+
+        b = self._buffer
+        if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
+            b = self._buffer = torch.empty_like(logits)
+        return b
 
     def compact(self, cache: Any, finished: Any, reorder: ReorderCache | None) -> Any:
         """Drop the rows that finished since the last call from the model's batch (``decode(compact=True)``)."""

@@ -312,3 +312,48 @@ def test_tokens_outside_the_vocabulary_reject(backend: str) -> None:
     assert np.asarray(batch.rejected).tolist() == [True, True, True, False]
     cur = a.cursor()
     assert cur.advance(-1) == a.reject and not a.cursor().allows(a.vocab_size)
+
+
+def test_every_open_state_has_a_draft_class_and_each_axis_one(auto: Automaton) -> None:
+    # decode(draft=...) proposes, per class, the token taken last in it: every field of every
+    # command (extensions included) gets a class; coordinates of one axis share theirs across
+    # commands, and nothing else shares a class with a coordinate.
+    by_class: dict[int, set[str]] = {}
+    for s, info in enumerate(auto.states):
+        c = int(auto.draft_class[s])
+        if auto.done[s] or info.kind == "init":
+            assert c == -1
+            continue
+        assert 0 <= c < len(auto.draft_classes), auto.describe(s)
+        f = info.expects
+        axis = getattr(f.param.type, "axis", "") if f is not None and f.param is not None else ""
+        key = f"axis {axis}" if axis else f"{f.command}.{f.key}" if f is not None else info.kind
+        by_class.setdefault(c, set()).add(key)
+    for c, keys in by_class.items():
+        name = auto.draft_classes[c]
+        if name.startswith("axis"):
+            assert keys == {name}
+        elif name == "part or stop":
+            assert keys <= {"start", "field"}
+        elif name == "command":
+            assert keys == {"part"}
+        else:
+            assert keys == {name}
+
+
+def test_snapshot_restore_allows_and_apply_rows(auto: Automaton) -> None:
+    tok = auto.tokenizer
+    b = auto.start(2, [60, 60], backend="numpy")
+    saved = b.snapshot()
+    rows0 = b.row().copy()
+    assert b.allows(np.array([tok.part, -1])).tolist() == [True, False]
+    assert b.allows(np.array([tok.pad, auto.vocab_size])).tolist() == [False, False]
+    b.advance(np.array([tok.part, tok.stop]))
+    rows1 = b.row().copy()
+    assert b.finished.tolist() == [False, True]
+    logits = np.random.default_rng(0).normal(size=(2, 2, auto.vocab_size)).astype(np.float32)
+    both = b.apply_rows(logits, np.stack([rows0, rows1], axis=1))
+    np.testing.assert_array_equal(both[:, 1], b.apply(logits[:, 1]))
+    b.restore(saved)
+    assert b.finished.tolist() == [False, False] and (b.row() == rows0).all()
+    np.testing.assert_array_equal(both[:, 0], b.apply(logits[:, 0]))

@@ -449,3 +449,111 @@ def test_decode_stream_raises_at_the_step_on_bad_logits() -> None:
 
     with pytest.raises(DecodeError, match=r"step \d+: .*row 0"):
         list(decode_stream(Broken(Bigram(auto.vocab_size), 2), auto, [StreamItem(), StreamItem()], 2, max_length=60))
+
+
+# -- drafting (speculative decoding) ---------------------------------------------------------------
+
+
+class DraftBigram(Bigram):
+    """A Bigram with ``verify`` and ``rewind``: its cache is the [B, t] tokens it has run, so a
+    rewind that keeps a rejected draft, or a call that skips a committed token, is caught."""
+
+    def __init__(self, *args, oracle: np.ndarray | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.oracle = None if oracle is None else torch.as_tensor(oracle)  # a program it writes: +20 on its tokens
+        self.positions = 0
+
+    def logits_at(self, tokens, slots, p):
+        """The logits after position ``p`` (0-based): those Bigram gives for the prefix tokens[:, : p + 1]."""
+        z = self.by_token[tokens[:, p]] + self.by_position[p + 1] + slots[:, p : p + 1].float() * 0.01 + self.bias
+        if self.oracle is not None and p + 1 < len(self.oracle):
+            z[:, self.oracle[p + 1]] += 20.0
+        return z
+
+    def logits(self, tokens, slots):
+        return self.logits_at(tokens, slots, tokens.shape[1] - 1)
+
+    def verify(self, tokens, slots, cache, n):
+        seen = 0 if cache is None else cache.shape[1]
+        if cache is not None:
+            assert torch.equal(cache, tokens[:, :seen])
+        assert tokens.shape[1] - seen >= n  # every position asked for is run now
+        self.calls += 1
+        self.positions += tokens.shape[1] - seen
+        z = torch.stack([self.logits_at(tokens, slots, p) for p in range(tokens.shape[1] - n, tokens.shape[1])], 1)
+        return z, tokens.clone()
+
+    def __call__(self, tokens, slots, cache):
+        z, cache = self.verify(tokens, slots, cache, 1)
+        return z[:, 0], cache
+
+    @staticmethod
+    def rewind(cache, length):
+        return cache[:, :length]
+
+
+@pytest.mark.parametrize("profile", ["native", "ase"])
+@pytest.mark.parametrize("sampling", [GREEDY, Sampling(temperature=0.9, top_p=0.8)], ids=["greedy", "top-p"])
+@pytest.mark.parametrize("rows", [1, 3])
+def test_drafting_gives_the_plain_loops_tokens(profile: str, sampling: Sampling, rows: int) -> None:
+    # Drafts change how many calls a scene takes, never what it writes: with the same seed every
+    # token and log-probability is the plain loop's, for any draft length, with prefixes and origins.
+    auto = build_automaton(FULL, profile)
+    room = FULL.read((_examples() / "room.ssl").read_text(encoding="utf-8"))
+    origins = [(0.5 * k, -0.25 * k, 0.0) for k in range(rows)]
+    prefix = [Scene(room.entities[:2], FULL)] + [None] * (rows - 1)
+    bias = {auto.tokenizer.stop: -2.0, auto.tokenizer.part: 1.0}
+    kw = dict(max_length=150, sampling=sampling, seed=5, origin=origins, prefix=prefix)
+    plain = decode(DraftBigram(auto.vocab_size, seed=3, scale=0.7, bias=bias), auto, rows, **kw)
+    for draft in (1, 3, 8):
+        step = DraftBigram(auto.vocab_size, seed=3, scale=0.7, bias=bias)
+        out = decode(step, auto, rows, draft=draft, compact=True, **kw)
+        assert [t.tolist() for t in out.tokens] == [t.tolist() for t in plain.tokens]
+        for a, b in zip(out.token_logprobs, plain.token_logprobs, strict=True):
+            assert np.allclose(a, b, atol=1e-5)
+        assert out.scenes == plain.scenes and out.prefix_entities == plain.prefix_entities
+        read_back(auto, out, 150)
+
+
+@pytest.mark.parametrize("profile", ["native", "ase"])
+def test_drafts_of_repeated_values_are_kept(profile: str) -> None:
+    # A model that writes the apartment example: its walls start where the last one ended and share
+    # height and thickness, so most drafts are kept and the scene takes far fewer calls.
+    auto = build_automaton(FULL, profile)
+    scene = FULL.read((_examples() / "apartment.ssl").read_text(encoding="utf-8"))
+    program = auto.tokenizer.tokenize(scene).tokens
+    n = len(program) + 5
+    plain_step = DraftBigram(auto.vocab_size, seed=1, scale=0.1, oracle=program)
+    plain = decode(plain_step, auto, 1, max_length=n)
+    assert plain.tokens[0].tolist() == program.tolist()
+    step = DraftBigram(auto.vocab_size, seed=1, scale=0.1, oracle=program)
+    out = decode(step, auto, 1, max_length=n, draft=6)
+    assert out.tokens[0].tolist() == program.tolist()
+    assert out.model_calls < 0.7 * plain.model_calls
+    assert step.positions <= 7 * out.model_calls  # at most 6 drafts a call, and the pick before them
+
+
+def test_bad_logits_at_a_drafted_position_raise_at_that_step() -> None:
+    auto = build_automaton(FULL, "native")
+    scene = FULL.read((_examples() / "room.ssl").read_text(encoding="utf-8"))
+    program = auto.tokenizer.tokenize(scene).tokens
+    step = DraftBigram(auto.vocab_size, scale=0.1, oracle=program)
+    inner = step.logits_at
+
+    def poisoned(tokens, slots, p):
+        z = inner(tokens, slots, p)
+        if p == 12:  # the logits of position 13: NaN on an allowed token
+            z[:, int(program[13])] = float("nan")
+        return z
+
+    step.logits_at = poisoned
+    with pytest.raises(DecodeError, match=r"step 13: row 0 \(state \d+: .*\): .*NaN"):
+        decode(step, auto, 1, max_length=len(program) + 5, draft=6)
+
+
+def test_draft_needs_a_step_that_can_verify_and_rewind() -> None:
+    auto = build_automaton(load_language(), "native")
+    with pytest.raises(ValueError, match="draft needs a step function with verify"):
+        decode(Bigram(auto.vocab_size), auto, 1, max_length=20, draft=4)
+    with pytest.raises(ValueError, match="draft must be >= 0"):
+        decode(Bigram(auto.vocab_size), auto, 1, max_length=20, draft=-1)

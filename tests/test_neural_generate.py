@@ -155,3 +155,49 @@ def test_continuous_batching_gives_each_cloud_what_it_decodes_alone(lang, model,
         assert a.tokens.tolist() == b.tokens.tolist()
         np.testing.assert_allclose(a.token_logprobs, b.token_logprobs, atol=1e-4)
         assert a.scene == b.scene and a.origin.tolist() == b.origin.tolist() and a.voxels == b.voxels
+
+
+@pytest.mark.parametrize("sampling", [Sampling(temperature=0.0), Sampling(temperature=1.0, top_p=0.9)])
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_drafted_generation_writes_what_plain_generation_writes(lang, restless, sampling, use_cache):
+    # The KV cache is rewound past each rejected draft: a stale key would change later logits.
+    auto = build_automaton(lang, "native")
+    for cloud, cap in zip(_clouds(2), (50, 90), strict=True):
+        v = voxelize(cloud)
+        kw = dict(max_length=cap, origins=[v.origin], sampling=sampling, seed=4, use_cache=use_cache)
+        plain = restless.generate(voxel_batch([v]), auto, draft=0, **kw)
+        out = restless.generate(voxel_batch([v]), auto, **kw)  # the default draft
+        assert out.tokens[0].tolist() == plain.tokens[0].tolist()
+        np.testing.assert_allclose(out.token_logprobs[0], plain.token_logprobs[0], atol=1e-4)
+        assert out.model_calls < plain.model_calls
+
+
+@torch.no_grad()
+def test_drafts_in_a_batch_rewind_every_row_and_survive_compaction(lang, restless):
+    from sslang.decoding import decode
+
+    auto = build_automaton(lang, "native")
+    voxels = [voxelize(c) for c in _clouds(3)]
+    memory, mask = restless.encode(voxel_batch(voxels))
+    kw = {"max_length": [30, 60, 90], "origin": [tuple(v.origin) for v in voxels]}
+    plain = decode(restless.step_function(memory, mask), auto, 3, **kw)
+    out = decode(restless.step_function(memory, mask), auto, 3, draft=4, compact=True, **kw)
+    for a, b in zip(out.tokens, plain.tokens, strict=True):
+        assert a.tolist() == b.tolist()
+    for a, b in zip(out.token_logprobs, plain.token_logprobs, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_the_cached_step_rewinds_and_refuses_to_rewind_forward(lang, model):
+    voxels = voxel_batch([voxelize(_clouds(1)[0])])
+    memory, mask = model.encode(voxels)
+    step = model.step_function(memory, mask)
+    tokens = torch.tensor([[1, 2, 5, 900, 901, 902]])
+    slots = torch.tensor([[1, 2, 4, 5, 6, 7]])
+    with torch.no_grad():
+        full, cache = step.verify(tokens, slots, None, 6)
+        cache = step.rewind(cache, 3)
+        again, cache = step.verify(tokens, slots, cache, 3)
+    torch.testing.assert_close(again, full[:, 3:], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="cannot rewind a cache of 6 positions to 7"):
+        step.rewind(cache, 7)

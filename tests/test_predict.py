@@ -296,6 +296,23 @@ def test_shipped_model_predicts_a_valid_scene_fast(tmp_path):
     assert seconds < 60
 
 
+def test_drafting_writes_the_same_scenes_and_defaults_to_the_models_draft(tmp_path):
+    from sslang.cli.predict import predict_command
+    from sslang.neural.model import DRAFT
+
+    default = next(p for p in predict_command.params if p.name == "draft").default
+    assert default == DRAFT
+    _shipped()
+    folder = toy_room(tmp_path / "room", 5.0, 4.0, door=True, points_per_m2=400)
+    texts = []
+    for draft in ("0", "3", str(DRAFT)):
+        out = tmp_path / f"p{draft}.txt"
+        r = run("predict", folder, "-o", out, "--draft", draft, "-q")
+        assert r.exit_code == 0, r.output
+        texts.append(out.read_text(encoding="utf-8"))
+    assert texts[0] == texts[1] == texts[2] and "make_wall" in texts[0]
+
+
 def test_prefix_completes_the_known_walls(tiny_ckpt, scenes, tmp_path):
     lang = load_language()
     gt = lang.read_file(scenes / "room_a" / "ase_scene_language.txt")

@@ -367,6 +367,15 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     help="Int8 weights in the decoder's linear layers: about 2.4x faster decoding for a large "
     "(paper-size) model on a CPU; none for the shipped small model.",
 )
+@click.option(
+    "--draft",
+    default=6,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Tokens drafted ahead of each decoder call and checked in that one call (speculative "
+    "decoding: the same output in fewer calls, 1.3x faster for the shipped model), where a scene "
+    "decodes alone (one input, or --batch 1). 0: off.",
+)
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary.")
 @ext_option
@@ -384,6 +393,7 @@ def predict_command(
     seed: int,
     device: str,
     int8: bool,
+    draft: int,
     force: bool,
     quiet: bool,
     exts: tuple[str, ...],
@@ -518,7 +528,12 @@ def predict_command(
 
         try:
             for k, pred in predictor.predict_stream(
-                loaded(), sampling=sampling, max_tokens=max_tokens, seed=seed, batch_size=min(batch_size, len(sources))
+                loaded(),
+                sampling=sampling,
+                max_tokens=max_tokens,
+                seed=seed,
+                batch_size=min(batch_size, len(sources)),
+                draft=draft,
             ):
                 write(ok[k], pred.scene, pred.entity_logprobs)
                 done.add(k)
@@ -542,6 +557,7 @@ def predict_command(
                         max_tokens=max_tokens,
                         seed=seed + written,
                         prefixes=[g[1] for g in pairs] if prefix_root is not None else None,
+                        draft=draft,
                     )
                 except SslangError as e:
                     fail(f"{', '.join(str(s.path) for s in ok)}: {e}")
@@ -577,6 +593,7 @@ def predict_clouds(
     max_tokens: int | None = None,
     seed: int = 0,
     prefixes: Sequence[Scene | None] | None = None,
+    draft: int | None = None,
 ) -> list[tuple[Scene, np.ndarray]]:
     """(scene in world coordinates, one log-probability per entity) for each (N, 3) world cloud, decoded in
     one batch with a :class:`sslang.neural.inference.Predictor`'s model and automaton.
@@ -584,9 +601,12 @@ def predict_clouds(
     The mask knows each cloud's origin (its minimum corner), so every coordinate lands inside the
     declared ranges once shifted back. ``prefixes`` (one Scene or None per cloud, in world coordinates)
     are completed rather than predicted from nothing. ``beam`` > 1 is beam search; ``samples`` > 1 keeps,
-    per cloud, the sample of the highest mean token log-probability.
+    per cloud, the sample of the highest mean token log-probability. ``draft``: see
+    :meth:`~sslang.neural.inference.Predictor.predict` (None: its default).
     """
     from ..decoding import GREEDY
+
+    extra = {} if draft is None else {"draft": draft}
 
     preds = predictor.predict(
         clouds,
@@ -597,5 +617,6 @@ def predict_clouds(
         seed=seed,
         prefix=None if prefixes is None else list(prefixes),
         batch_size=max(1, len(clouds)),
+        **extra,
     )
     return [(p.scene, p.entity_logprobs) for p in preds]
