@@ -377,6 +377,7 @@ def _decode_drafted(
         # Draft positions t .. t + k - 1 along the grammar, keeping each position's state, mask row,
         # forced token and draft class.
         k = min(draft, run.width - 1 - t)
+        drafter.log.clear()  # only this call's writes can be undone
         states, mask_rows, forceds, classes = [], [], [], []
         for j in range(k + 1):
             states.append(batch.snapshot())
@@ -436,7 +437,7 @@ class _Drafter:
         cls = np.where(automaton.draft_class < 0, n, automaton.draft_class)  # column n: no class
         self.cls = torch.as_tensor(cls, dtype=torch.long, device=device)
         self.last = torch.full((rows, n + 1), -1, dtype=torch.long, device=device)
-        self.log: list[Any] = []  # the values overwritten, newest last
+        self.log: list[Any] = []  # the values overwritten since the call began, newest last
         self.n = n
 
     def classes(self, batch: BatchState) -> Any:
@@ -451,8 +452,6 @@ class _Drafter:
         """Record the tokens taken in these classes."""
         self.log.append(self.last.gather(1, classes))
         self.last.scatter_(1, classes, tokens.unsqueeze(1))
-        if len(self.log) > 64:
-            del self.log[:32]
 
     def undo(self, classes: list[Any]) -> None:
         """Take back the last ``len(classes)`` observations (made in these classes), newest first."""

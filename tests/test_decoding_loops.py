@@ -505,7 +505,7 @@ def test_drafting_gives_the_plain_loops_tokens(profile: str, sampling: Sampling,
     bias = {auto.tokenizer.stop: -2.0, auto.tokenizer.part: 1.0}
     kw = dict(max_length=150, sampling=sampling, seed=5, origin=origins, prefix=prefix)
     plain = decode(DraftBigram(auto.vocab_size, seed=3, scale=0.7, bias=bias), auto, rows, **kw)
-    for draft in (1, 3, 8):
+    for draft in (1, 3, 8, 70):
         step = DraftBigram(auto.vocab_size, seed=3, scale=0.7, bias=bias)
         out = decode(step, auto, rows, draft=draft, compact=True, **kw)
         assert [t.tolist() for t in out.tokens] == [t.tolist() for t in plain.tokens]
