@@ -281,7 +281,6 @@ class _Replay:
 
     def __init__(self, inner: Any, program: np.ndarray):
         self.inner, self.program = inner, torch.as_tensor(program, dtype=torch.long)
-        self.calls = 0
 
     def verify(self, tokens: torch.Tensor, slots: torch.Tensor, cache: Any, n: int):
         z, cache = self.inner.verify(tokens, slots, cache, n)

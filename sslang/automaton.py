@@ -1193,18 +1193,6 @@ class BatchState:
         """The only allowed token of each sequence, or -1 where there is a choice."""
         return self._forced[self.row()]
 
-    def allows(self, tokens: Any) -> Any:
-        """Whether each sequence's grammar allows its token now ([B] bool; a token outside the
-        vocabulary, such as -1, is not allowed)."""
-        v = self.automaton.vocab_size
-        t = self.tables
-        if t.torch is not None:
-            ok = (tokens >= 0) & (tokens < v)
-            return self._allowed[self.row(), tokens.clamp(0, v - 1)] & ok
-        tokens = np.asarray(tokens)
-        ok = (tokens >= 0) & (tokens < v)
-        return self._allowed[self.row(), np.clip(tokens, 0, v - 1)] & ok
-
     def snapshot(self) -> Any:
         """A copy of every sequence's registers (state, budget, counts), for :meth:`restore`: a
         loop that advances along tokens it may take back (drafting) saves and restores them."""

@@ -360,6 +360,13 @@ def _decode_drafted(
             drawn.append(torch.rand(rows, generator=gen, device=dev))
         return torch.stack(drawn[t : t + n], dim=1)  # [B, n]
 
+    def take(t: int, nxt: Any, classes: Any) -> None:
+        """Position ``t`` gets ``nxt``: in the history, the drafter and the automaton."""
+        tokens[:, t] = nxt
+        drafter.observe(classes, nxt)
+        batch.advance(nxt)
+        slots[:, t] = batch.slots
+
     cache: Any = None
     t = 1
     while t < run.width:
@@ -368,10 +375,8 @@ def _decode_drafted(
         forced = run.forced(t)
         if skip_forced and bool((forced >= 0).all()):
             uniforms(t)  # drawn whether used or not
-            tokens[:, t], logprobs[:, t] = forced, 0.0
-            drafter.observe(drafter.classes(batch), forced)
-            batch.advance(forced)
-            slots[:, t] = batch.slots
+            logprobs[:, t] = 0.0
+            take(t, forced, drafter.classes(batch))
             t += 1
             continue
         # Draft positions t .. t + k - 1 along the grammar, keeping each position's state, mask row,
@@ -388,12 +393,8 @@ def _decode_drafted(
             classes.append(c)
             if j == k:
                 break
-            d = drafter.propose(c).where(f < 0, f).clamp_(min=tok.pad)
-            tokens[:, t + j] = d
-            drafter.observe(c, d)
-            batch.advance(d)
-            slots[:, t + j] = batch.slots
-        logits, cache = run.verify_step(step, t + k, k + 1, cache)
+            take(t + j, drafter.propose(c).where(f < 0, f).clamp_(min=tok.pad), c)
+        logits, cache = run.call(step.verify, t + k, cache, k + 1)  # [B, k + 1, V]
         masked = batch.apply_rows(logits, torch.stack(mask_rows, dim=1))  # [B, k + 1, V]
         f = torch.stack(forceds, dim=1)
         picks = choose(masked.flatten(0, 1), sampling, uniforms(t, k + 1).flatten()).view(rows, k + 1)
@@ -409,12 +410,8 @@ def _decode_drafted(
             _raise_bad(batch, masked[:, j], f[:, j] < 0, t + j)
         drafter.undo(classes[kept:k])  # what the rejected drafts wrote
         batch.restore(states[kept])
-        nxt = picks[:, kept]
-        tokens[:, t + kept] = nxt
         logprobs[:, t : t + kept + 1] = lp[:, : kept + 1]
-        drafter.observe(classes[kept], nxt)
-        batch.advance(nxt)
-        slots[:, t + kept] = batch.slots
+        take(t + kept, picks[:, kept], classes[kept])
         if kept + 1 < k:  # positions drafted past the first miss: back to PAD
             tokens[:, t + kept + 1 : t + k] = tok.pad
             slots[:, t + kept + 1 : t + k] = tok.pad_slot
@@ -438,7 +435,6 @@ class _Drafter:
         self.cls = torch.as_tensor(cls, dtype=torch.long, device=device)
         self.last = torch.full((rows, n + 1), -1, dtype=torch.long, device=device)
         self.log: list[Any] = []  # the values overwritten since the call began, newest last
-        self.n = n
 
     def classes(self, batch: BatchState) -> Any:
         """[B, 1] the draft class of each row's next token."""
@@ -457,7 +453,6 @@ class _Drafter:
         """Take back the last ``len(classes)`` observations (made in these classes), newest first."""
         for c in reversed(classes):
             self.last.scatter_(1, c, self.log.pop())
-        self.last[:, self.n] = -1
 
 
 def beam_search(
@@ -754,42 +749,27 @@ class _Run:
                     self.prefix_lengths[b] = len(toks)
             self.pre = torch.from_numpy(pre).to(dev)
 
-    def masked_step(self, step: Callable[..., Any], t: int, cache: Any) -> tuple[Any, Any]:
-        """One model call on the first ``t`` positions, its logits masked by the grammar; (masked, cache)."""
-        import torch
-
+    def call(self, fn: Callable[..., Any], t: int, cache: Any, *args: Any) -> tuple[Any, Any]:
+        """One model call, ``fn(tokens[:, :t], slots[:, :t], cache, *args)`` (a step, or a step's
+        ``verify``) → (logits, cache); rows that left the batch get zero logits."""
         rows = self.open_rows
         if rows is None:
-            logits, cache = step(self.tokens[:, :t], self.slots[:, :t], cache)
+            logits, cache = fn(self.tokens[:, :t], self.slots[:, :t], cache, *args)
         else:  # compacted: the model sees the open rows only; finished ones are forced to PAD anyway
-            part, cache = step(self.tokens[rows, :t], self.slots[rows, :t], cache)
-            logits = part.new_zeros((len(self.tokens), part.shape[1])).index_copy_(0, rows, part)
-        self.calls += 1
-        b = self._buffer
-        if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
-            b = self._buffer = torch.empty_like(logits)
-        return self.batch.apply(logits, out=b), cache
-
-    def verify_step(self, step: Any, t: int, n: int, cache: Any) -> tuple[Any, Any]:
-        """One model call on the first ``t`` positions that returns the logits after each of the
-        last ``n`` ([B, n, V]; ``decode``'s ``draft``); rows that left the batch get zeros."""
-        rows = self.open_rows
-        if rows is None:
-            logits, cache = step.verify(self.tokens[:, :t], self.slots[:, :t], cache, n)
-        else:
-            part, cache = step.verify(self.tokens[rows, :t], self.slots[rows, :t], cache, n)
+            part, cache = fn(self.tokens[rows, :t], self.slots[rows, :t], cache, *args)
             logits = part.new_zeros((len(self.tokens), *part.shape[1:])).index_copy_(0, rows, part)
         self.calls += 1
         return logits, cache
 
-    def buffer_like(self, logits: Any) -> Any:
-        """The reusable buffer of the masked logits, for logits of this shape and dtype."""
+    def masked_step(self, step: Callable[..., Any], t: int, cache: Any) -> tuple[Any, Any]:
+        """One model call on the first ``t`` positions, its logits masked by the grammar; (masked, cache)."""
         import torch
 
+        logits, cache = self.call(step, t, cache)
         b = self._buffer
         if b is None or b.dtype != logits.dtype or b.shape != logits.shape:
             b = self._buffer = torch.empty_like(logits)
-        return b
+        return self.batch.apply(logits, out=b), cache
 
     def compact(self, cache: Any, finished: Any, reorder: ReorderCache | None) -> Any:
         """Drop the rows that finished since the last call from the model's batch (``decode(compact=True)``)."""

@@ -341,13 +341,11 @@ def test_every_open_state_has_a_draft_class_and_each_axis_one(auto: Automaton) -
             assert keys == {name}
 
 
-def test_snapshot_restore_allows_and_apply_rows(auto: Automaton) -> None:
+def test_snapshot_restore_and_apply_rows(auto: Automaton) -> None:
     tok = auto.tokenizer
     b = auto.start(2, [60, 60], backend="numpy")
     saved = b.snapshot()
     rows0 = b.row().copy()
-    assert b.allows(np.array([tok.part, -1])).tolist() == [True, False]
-    assert b.allows(np.array([tok.pad, auto.vocab_size])).tolist() == [False, False]
     b.advance(np.array([tok.part, tok.stop]))
     rows1 = b.row().copy()
     assert b.finished.tolist() == [False, True]
