@@ -99,8 +99,8 @@ def config_from_dict(d: dict[str, Any]) -> ModelConfig:
 
 
 #: Tokens drafted ahead of each decoder call by default (``decode``'s ``draft``; a batch of one scene):
-#: the fastest of 2-8 for the shipped model on this 2-core CPU, where a call of 7 positions costs about
-#: 1.7 calls of one and keeps 2.3 tokens on average (benchmarks/bench_predict.py).
+#: the fastest of 2-8 for the shipped model on this 2-core CPU, where a call of 7 positions costs 1.7-2
+#: calls of one and keeps 2.3 tokens on average (benchmarks/bench_predict.py).
 DRAFT = 6
 
 #: Named sizes. ``small`` is sized for training on a 2-core CPU in about an hour (≈2.5M parameters):

@@ -373,7 +373,8 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     show_default=True,
     type=click.IntRange(min=0),
     help="Tokens drafted ahead of each decoder call and checked in that one call (speculative "
-    "decoding: the same output in fewer calls, 1.3x faster for the shipped model), where a scene "
+    "decoding: the same output in 2.3x fewer calls, 1.0-1.4x faster for the shipped model on 2 CPU "
+    "cores), where a scene "
     "decodes alone (one input, or --batch 1). 0: off.",
 )
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
