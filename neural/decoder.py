@@ -1,7 +1,10 @@
 """The scene-program decoder: pre-norm transformer layers on ``F.scaled_dot_product_attention``.
 
 Each position's input is its token embedding + position embedding + slot embedding (the slot is
-the SceneScript "type": from the tokenizer when training, from the automaton when decoding).
+the SceneScript "type": from the tokenizer when training, from the automaton when decoding), and,
+with a value table (:func:`value_table`), the Fourier features of the number a value token stands
+for, in the encoder's basis: a coordinate's on its axis, so that a written ``position_x`` and the
+encoder tokens near it share a frame.
 Layers: causal self-attention, cross-attention to the encoder tokens (with their padding mask),
 an MLP. One module, two modes: :meth:`Decoder.forward` runs a whole sequence (training), and
 :meth:`Decoder.step` runs only new positions against a :class:`KVCache` (generation): self-attention
@@ -24,12 +27,45 @@ at its own position, and a finished row restarts with the next scene (:meth:`Dec
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["Decoder", "DecoderLayer", "KVCache", "RowCache", "attention_mask"]
+from .encoder import fourier_features
+
+if TYPE_CHECKING:
+    from sslang.tokenizer import Tokenizer
+
+__all__ = ["Decoder", "DecoderLayer", "KVCache", "RowCache", "attention_mask", "value_table"]
+
+#: Blocks of the value features: a coordinate on x, y or z, and any other real number (a size).
+_VALUE_BLOCKS = 4
+
+
+def value_table(tokenizer: Tokenizer) -> torch.Tensor:
+    """[n_slots, 5] float64 per slot: the first value token, the number of values, the value of the
+    first, the step, and the block (0-2: a coordinate on x, y, z; 3: another real; -1: no number).
+    Derived from the declarations, so a user's command gets it too.
+
+    >>> from sslang import load_language
+    >>> tok = load_language().tokenizer("native")
+    >>> t = value_table(tok)
+    >>> f = next(f for f in tok.fields["make_wall"] if f.key == "a_y")
+    >>> t[f.slot].tolist()[3:], t[tok.stop_slot, 4].item()
+    ([0.05, 1.0], -1.0)
+    """
+    table = torch.zeros((tokenizer.n_slots, 5), dtype=torch.float64)
+    table[:, 4] = -1
+    for fields in tokenizer.fields.values():
+        for f in fields:
+            t = f.param.type if f.param is not None else None
+            if f.kind != "real" or t is None:
+                continue
+            block = "xyz".index(t.axis) if getattr(t, "axis", "") in ("x", "y", "z") else 3
+            table[f.slot] = torch.tensor([f.first_token, f.size, t.min, t.resolution, block], dtype=torch.float64)
+    return table
 
 
 class _Attention(nn.Module):
@@ -308,6 +344,10 @@ class Decoder(nn.Module):
         max_length: int,
         d_ff: int | None = None,
         dropout: float = 0.0,
+        *,
+        values: torch.Tensor | None = None,
+        fourier_bands: int = 10,
+        extent_m: float = 25.6,
     ):
         super().__init__()
         self.max_length = max_length
@@ -327,13 +367,44 @@ class Decoder(nn.Module):
         )
         for emb in (self.token_embedding, self.position_embedding, self.slot_embedding):
             nn.init.normal_(emb.weight, std=0.02)
+        self.value_projection: nn.Linear | None = None
+        if values is not None:
+            if values.shape != (n_slots, 5):
+                raise ValueError(f"value table of shape {tuple(values.shape)}; expected ({n_slots}, 5)")
+            self.fourier_bands, self.extent_m = fourier_bands, extent_m
+            self.register_buffer("value_first", values[:, 0].long(), persistent=False)
+            self.register_buffer("value_size", values[:, 1].long(), persistent=False)
+            self.register_buffer("value_min", values[:, 2].float(), persistent=False)
+            self.register_buffer("value_step", values[:, 3].float(), persistent=False)
+            self.register_buffer("value_block", values[:, 4].long(), persistent=False)
+            # Zero at first: a trained decoder given this branch starts as it was.
+            self.value_projection = nn.Linear(_VALUE_BLOCKS * (2 * fourier_bands + 1), d_model)
+            nn.init.zeros_(self.value_projection.weight)
+            nn.init.zeros_(self.value_projection.bias)
+
+    def value_features(self, tokens: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[...] tokens and slots → [..., 4 · (2 · bands + 1)]: each value token's number in metres
+        (divided by the encoder's extent, as its coordinates are) through ``fourier_features``, in
+        its block; zeros where a position holds no number."""
+        k = tokens - self.value_first[slots]
+        block = torch.where((k >= 0) & (k < self.value_size[slots]), self.value_block[slots], -1)
+        x = (self.value_min[slots] + k.clamp(min=0) * self.value_step[slots]) / self.extent_m
+        f = fourier_features(x[..., None].to(self.token_embedding.weight.dtype), self.fourier_bands)
+        onehot = block[..., None] == torch.arange(_VALUE_BLOCKS, device=block.device)
+        return (onehot[..., None] * f[..., None, :]).flatten(-2)
+
+    def _inputs(self, tokens: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        x = self.token_embedding(tokens) + self.position_embedding(pos) + self.slot_embedding(slots)
+        if self.value_projection is not None:
+            x = x + self.value_projection(self.value_features(tokens, slots))
+        return x
 
     def _embed(self, tokens: torch.Tensor, slots: torch.Tensor, start: int) -> torch.Tensor:
         t = tokens.shape[1]
         if start + t > self.max_length:
             raise ValueError(f"{start + t} positions; this decoder has {self.max_length}")
         pos = torch.arange(start, start + t, device=tokens.device)
-        return self.token_embedding(tokens) + self.position_embedding(pos)[None] + self.slot_embedding(slots)
+        return self._inputs(tokens, slots, pos[None])
 
     def memory_kv(self, memory: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [layer.cross_attn.memory_kv(memory) for layer in self.layers]
@@ -384,8 +455,7 @@ class Decoder(nn.Module):
         pos = cache.lengths
         if len(pos) and int(pos.max()) >= self.max_length:
             raise ValueError(f"{int(pos.max()) + 1} positions; this decoder has {self.max_length}")
-        x = self.token_embedding(tokens) + self.position_embedding(pos) + self.slot_embedding(slots)
-        x = x[:, None]
+        x = self._inputs(tokens, slots, pos)[:, None]
         cache.begin_step()
         for i, layer in enumerate(self.layers):
             x = layer(x, (cache.memory_k[i], cache.memory_v[i]), cache.attn_mask, cache, i)

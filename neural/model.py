@@ -32,7 +32,7 @@ from torch import nn
 from sslang.automaton import Automaton, Prefix, build_automaton
 from sslang.decoding import GREEDY, Decoded, Sampling, decode
 
-from .decoder import Decoder, KVCache
+from .decoder import Decoder, KVCache, value_table
 from .encoder import VoxelEncoder
 
 if TYPE_CHECKING:
@@ -69,6 +69,9 @@ class ModelConfig:
     groups: int = 8
     fourier_bands: int = 10
     extent_m: float = 25.6
+    #: add the Fourier features of each value token's number to the decoder's input (the tokenizer's
+    #: value table; see ``decoder.value_table``), through a projection that starts at zero
+    value_features: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % self.n_heads:
@@ -150,8 +153,10 @@ class VoxelBatch:
 class SceneScriptModel(nn.Module):
     """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding."""
 
-    def __init__(self, config: ModelConfig, vocab_size: int, n_slots: int):
+    def __init__(self, config: ModelConfig, vocab_size: int, n_slots: int, values: torch.Tensor | None = None):
         super().__init__()
+        if config.value_features and values is None:
+            raise ValueError("value_features needs the tokenizer's value table (build_model passes it)")
         self.config = config
         self.vocab_size = vocab_size
         self.n_slots = n_slots
@@ -166,7 +171,19 @@ class SceneScriptModel(nn.Module):
             fourier_bands=c.fourier_bands,
             extent_m=c.extent_m,
         )
-        self.decoder = Decoder(vocab_size, n_slots, c.d_model, c.n_layers, c.n_heads, c.max_length, c.d_ff, c.dropout)
+        self.decoder = Decoder(
+            vocab_size,
+            n_slots,
+            c.d_model,
+            c.n_layers,
+            c.n_heads,
+            c.max_length,
+            c.d_ff,
+            c.dropout,
+            values=values if c.value_features else None,
+            fourier_bands=c.fourier_bands,
+            extent_m=c.extent_m,
+        )
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters of the encoder, the decoder, and in all."""
@@ -379,4 +396,4 @@ def build_model(config: ModelConfig | str, tokenizer: Tokenizer) -> SceneScriptM
         config = PRESETS[config]
     if config.max_length > tokenizer.max_length:
         config = dataclasses.replace(config, max_length=tokenizer.max_length)
-    return SceneScriptModel(config, tokenizer.vocab_size, tokenizer.n_slots)
+    return SceneScriptModel(config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer))

@@ -52,6 +52,7 @@ from sslang.values import Real
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
+from .decoder import value_table
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
@@ -569,12 +570,38 @@ def _truncate_metrics(path: Path, step: int) -> None:
 # -- the loop ----------------------------------------------------------------------------------
 
 
+#: Model config keys a fine-tune (``--init``) may change: they add no weights, or add a branch that
+#: starts at zero, so the checkpoint's model is unchanged at step 0.
+_GROWABLE = {"value_features": True, "dropout": None}
+
+
+def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScriptModel:
+    """``model`` with the recipe's ``[model]`` keys applied: only those of ``_GROWABLE``; any other
+    key that differs from the checkpoint's config is refused, naming it."""
+    old = model.config
+    changed = {k: v for k, v in recipe.model_overrides.items() if getattr(old, k) != v}
+    for k, v in changed.items():
+        if k not in _GROWABLE or _GROWABLE[k] not in (None, v):
+            raise SslangError(
+                f"--init {recipe.init}: its model has {k} = {getattr(old, k)!r}; a fine-tune cannot make it "
+                f"{v!r} (it may switch on {', '.join(k for k, v in _GROWABLE.items() if v)} and change dropout): "
+                f"drop {k} from the recipe's [model]"
+            )
+    if not changed:
+        return model
+    grown = SceneScriptModel(dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok))
+    missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
+    # What is missing is the new branch, at its zero start.
+    assert not unexpected and all(k.startswith("decoder.value_projection.") for k in missing), (missing, unexpected)
+    return grown
+
+
 def _build(recipe: Recipe, language: Language, d: _Dist) -> tuple[SceneScriptModel, dict[str, Any]]:
     torch.manual_seed(recipe.seed)
     info: dict[str, Any] = {}
     if recipe.init:
         ck = load_checkpoint(recipe.init, language, profile=recipe.profile)
-        model = ck.model
+        model = _grown(ck.model, recipe, language.tokenizer(recipe.profile))
         info = {"init": str(recipe.init), "init_step": ck.info.get("step"), "remapped": ck.remapped}
     else:
         config = config_from_dict({**PRESETS[recipe.model].as_dict(), **recipe.model_overrides})

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -193,16 +192,18 @@ def _columns(path: Path, want: tuple[str, ...], optional: tuple[str, ...] = ()) 
     cells = first.split(",")
     text_cols = [i for i, v in enumerate(cells) if not _is_number(v)]
     keep = [i for i in range(len(header)) if i not in text_cols]
-    flat = body
-    for i in sorted(text_cols, reverse=True):  # drop text columns (graph_uid) before the numeric parse
-        if i == len(header) - 1:
-            flat = re.sub(r",[^,\n]*$", "", flat, flags=re.M)
-        else:
-            flat = re.sub(rf"^((?:[^,\n]*,){{{i}}})[^,\n]*,", r"\1", flat, flags=re.M)
-    values = np.fromstring(flat.replace("\n", ","), sep=",") if flat else np.zeros(0)
-    if values.size % len(keep):
-        raise SslangError(f"{path}: rows do not all have {len(header)} columns")
-    table = values.reshape(-1, len(keep))
+    if text_cols:  # (graph_uid): loadtxt skips them, 3x faster than cutting them out of the text first
+        if body.count(",") != (body.count("\n") + 1) * (len(header) - 1):
+            raise SslangError(f"{path}: rows do not all have {len(header)} columns")
+        try:
+            table = np.loadtxt(io.StringIO(body), delimiter=",", usecols=keep, ndmin=2, comments=None)
+        except ValueError as e:
+            raise SslangError(f"{path}: malformed rows ({e})") from None
+    else:
+        values = np.fromstring(body.replace("\n", ","), sep=",")
+        if values.size % len(keep):
+            raise SslangError(f"{path}: rows do not all have {len(header)} columns")
+        table = values.reshape(-1, len(keep))
     if table.shape[0] != body.count("\n") + 1:
         raise SslangError(f"{path}: malformed rows (a value that is not a number?)")
     out = {}

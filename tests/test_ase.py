@@ -114,6 +114,16 @@ def test_bad_point_files_are_errors_not_tracebacks(tmp_path):
         fh.write("px_world,py_world,pz_world,inv_dist_std,dist_std\n1,2,3,4\n")
     with pytest.raises(SslangError, match="columns"):
         read_points(tmp_path / "b.csv.gz")
+    # With a text column (graph_uid, parsed another way): a short row, a long row, a word in a number's place.
+    head = "uid,graph_uid,px_world,py_world,pz_world,inv_dist_std,dist_std\n0,g,1,2,3,0,0\n"
+    for row, message in [
+        ("1,g,1,2,3,0", "rows do not all have 7 columns"),
+        ("1,g,1,2,3,0,0,9", "rows do not all have 7 columns"),
+        ("1,g,1,two,3,0,0", "malformed rows .*could not convert string 'two'"),
+    ]:
+        (tmp_path / "c.csv").write_text(head + row + "\n")
+        with pytest.raises(SslangError, match=message):
+            read_points(tmp_path / "c.csv")
     with pytest.raises(SslangError, match="not a folder"):
         load_scene_folder(tmp_path / "nope")
 

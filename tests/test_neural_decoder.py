@@ -119,3 +119,74 @@ def test_row_cache_rows_at_their_own_positions_equal_each_sequence_alone():
                 pos = {i: pos[r] for i, r in enumerate(keep)}
     for i in range(4):
         assert torch.allclose(torch.stack(got[i]), want[i], atol=1e-5), i
+
+
+@pytest.mark.parametrize("profile", ["native", "ase"])
+def test_the_value_table_gives_every_real_field_of_every_extension_its_number(profile):
+    from sslang import available_extensions
+    from sslang.neural.decoder import value_table
+
+    tok = load_language(tuple(available_extensions())).tokenizer(profile)
+    table = value_table(tok)
+    seen = set()
+    for fields in tok.fields.values():
+        for f in fields:
+            first, size, lo, step, block = table[f.slot].tolist()
+            if f.kind != "real":
+                assert block == -1
+                continue
+            t = f.param.type
+            assert (first, size, lo, step) == (f.first_token, f.size, t.min, t.resolution)
+            assert block == ("xyz".index(t.axis) if t.axis else 3)
+            seen.add(block)
+    assert seen == {0, 1, 2, 3}
+    assert table[tok.stop_slot, 4] == -1
+
+
+def _value_decoder(seed: int = 0):
+    from sslang.neural.decoder import value_table
+
+    tok = load_language().tokenizer("native")
+    torch.manual_seed(seed)
+    dec = Decoder(tok.vocab_size, tok.n_slots, 32, 2, 4, 64, values=value_table(tok), fourier_bands=4).eval()
+    return tok, dec
+
+
+def test_value_features_are_the_fourier_features_of_each_tokens_number_on_its_axis():
+    from sslang.neural.encoder import fourier_features
+
+    tok, dec = _value_decoder()
+    f = {(c, x.key): x for c, fs in tok.fields.items() for x in fs}
+    py, width = f["make_door", "position_y"], f["make_door", "width"]
+    # position_y = -50 + 1203 * 0.05 = 10.15 m; width = 0 + 45 * 0.02 = 0.9 m; then a command token.
+    tokens = torch.tensor([py.first_token + 1203, width.first_token + 45, tok.stop])
+    slots = torch.tensor([py.slot, width.slot, tok.stop_slot])
+    got = dec.value_features(tokens, slots).view(3, 4, 9)
+    want = fourier_features(torch.tensor([[10.15 / 25.6], [0.9 / 25.6]]), 4)
+    assert torch.allclose(got[0, 1], want[0], atol=1e-5) and torch.allclose(got[1, 3], want[1], atol=1e-5)
+    assert got[0, [0, 2, 3]].abs().sum() == 0 and got[1, :3].abs().sum() == 0  # only on its own axis
+    assert got[2].abs().sum() == 0  # no number: nothing added
+    # A token outside its field's values (a slot shown a command token) adds nothing either.
+    assert dec.value_features(torch.tensor([tok.stop]), torch.tensor([py.slot])).abs().sum() == 0
+
+
+def test_value_features_start_at_zero_and_keep_the_cache_exact_once_trained():
+    tok, dec = _value_decoder()
+    plain = Decoder(tok.vocab_size, tok.n_slots, 32, 2, 4, 64).eval()
+    missing, unexpected = dec.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == ["value_projection.bias", "value_projection.weight"]
+    mem, mask = torch.randn(2, 7, 32), torch.ones(2, 7, dtype=torch.bool)
+    tok_ids = torch.randint(0, tok.vocab_size, (2, 12))
+    slots = torch.randint(0, tok.n_slots, (2, 12))
+    with torch.no_grad():
+        assert torch.equal(dec(tok_ids, slots, mem, mask), plain(tok_ids, slots, mem, mask))
+        torch.nn.init.normal_(dec.value_projection.weight)  # as after training
+        full = dec(tok_ids, slots, mem, mask)
+        assert not torch.allclose(full, plain(tok_ids, slots, mem, mask))
+        cache = dec.new_cache(mem, mask)
+        steps = torch.cat([dec.step(tok_ids[:, i : i + 1], slots[:, i : i + 1], cache) for i in range(12)], 1)
+        rows = dec.new_row_cache(2)
+        for r in range(2):
+            dec.admit(rows, r, mem[r])
+        per_row = torch.stack([dec.step_rows(tok_ids[:, i], slots[:, i], rows) for i in range(12)], 1)
+    assert torch.allclose(steps, full, atol=1e-5) and torch.allclose(per_row, full, atol=1e-5)

@@ -266,6 +266,32 @@ def test_fine_tune_on_a_new_command(rooms, tmp_path):
     assert load_checkpoint(tmp_path / "ft" / "model.safetensors", load_language([str(STAIRS)])).remapped is False
 
 
+def test_a_fine_tune_can_switch_on_value_features_and_nothing_else(rooms, tmp_path):
+    from sslang.neural.model import VoxelBatch
+    from sslang.neural.train import _grown
+
+    train(_recipe(rooms, tmp_path / "base", steps=4), progress=False)
+    base = load_checkpoint(tmp_path / "base" / "model.safetensors")
+    tok = base.language.tokenizer("native")
+    grown = _grown(base.model, recipe_from("tiny", {"model_overrides": {"value_features": True}}), tok).eval()
+    vox = VoxelBatch(torch.tensor([[0, 0, 0, 0], [0, 5, 2, 1]]), torch.rand(2, 3), 1)
+    toks, slots = torch.randint(0, tok.vocab_size, (1, 30)), torch.randint(0, tok.n_slots, (1, 30))
+    with torch.no_grad():  # the new branch starts at zero: the same model at step 0
+        assert torch.equal(grown(vox, toks, slots), base.model(vox, toks, slots))
+    with pytest.raises(SslangError, match=r"its model has d_model = 32; a fine-tune cannot make it 64.*drop d_model"):
+        _grown(base.model, recipe_from("tiny", {"model_overrides": {"d_model": 64}}), tok)
+
+    out = tmp_path / "ft"
+    init = str(tmp_path / "base" / "model.safetensors")
+    train(_recipe(rooms, out, steps=3, init=init, model_overrides={"value_features": True}), progress=False)
+    ft = load_checkpoint(out / "model.safetensors")
+    assert ft.model.config.value_features and read_metadata(out / "model.safetensors")["config"]["value_features"]
+    assert ft.model.decoder.value_projection.weight.abs().sum() > 0  # it trained
+    # Loaded into a language with a new command, the table is rebuilt from that language.
+    stairs = load_checkpoint(out / "model.safetensors", load_language([str(STAIRS)]))
+    assert stairs.model.decoder.value_block.shape == (stairs.language.tokenizer("native").n_slots,)
+
+
 def test_ddp_two_processes_match_one(rooms, tmp_path):
     common = ["--config", "tiny", "--data", str(rooms / "data"), "--steps", "3", "--batch-size", "4"]
     common += ["--augment", "none", "--translate", "0", "--val-fraction", "0", "--ckpt-every", "3"]
