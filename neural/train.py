@@ -804,6 +804,9 @@ def train(
         writer.close()
     if d.main and (out / METRICS_FILE).exists():
         plot_curves(out)
+    # Every rank leaves together: a rank that tears its process group down while rank 0 still
+    # plots was seen to abort in gloo's shutdown (once, in a loaded full-suite run).
+    _barrier(d)
     result["step"] = step
     return result
 
