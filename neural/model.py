@@ -1,9 +1,10 @@
 """The SceneScript model: a sparse voxel encoder and a transformer decoder, in one readable file.
 
-``SceneScriptModel(config, vocab_size, n_slots)``; :func:`build_model` takes the vocabulary and the
-slot table from a tokenizer (a :class:`~sslang.language.Language` and a profile). The config is a
-frozen dataclass with named presets (:data:`PRESETS`): ``tiny`` for tests, ``small`` for the shipped
-CPU model, ``paper`` for the published size (d=512, 8 layers, 8 heads, ≈20M-parameter encoder).
+``SceneScriptModel(config, vocab_size, n_slots, values)``; :func:`build_model` takes the vocabulary,
+the slot table and the value table (``decoder.value_table``, read when ``config.value_features``)
+from a tokenizer (a :class:`~sslang.language.Language` and a profile). The config is a frozen
+dataclass with named presets (:data:`PRESETS`): ``tiny`` for tests, ``small`` for the shipped CPU
+model, ``paper`` for the published size (d=512, 8 layers, 8 heads, ≈20M-parameter encoder).
 
 :meth:`SceneScriptModel.step_function` gives the ``step`` that :func:`sslang.decoding.decode` calls,
 so every generated sequence is grammar-constrained; :meth:`SceneScriptModel.generate` does both.
@@ -151,7 +152,8 @@ class VoxelBatch:
 
 
 class SceneScriptModel(nn.Module):
-    """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding."""
+    """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding.
+    ``values``: the tokenizer's value table, needed when ``config.value_features``."""
 
     def __init__(self, config: ModelConfig, vocab_size: int, n_slots: int, values: torch.Tensor | None = None):
         super().__init__()
