@@ -48,9 +48,8 @@ import torch
 from sslang.errors import SslangError
 from sslang.language import Language, load_language
 from sslang.tokenizer import Tokenizer
-from sslang.values import Real
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .decoder import value_table
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
@@ -78,7 +77,11 @@ class Recipe:
     model: str = field(default="small", metadata={"help": f"Model preset ({', '.join(PRESETS)})."})
     model_overrides: dict[str, Any] = field(default_factory=dict, metadata={"help": "ModelConfig fields to change."})
     init: str = field(
-        default="", metadata={"help": "Start from this checkpoint (fine-tune; its model config; remapped by meaning)."}
+        default="",
+        metadata={
+            "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
+            "recipe's [model] may only switch on value_features or change dropout."
+        },
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
     stop_at: int = field(
@@ -232,6 +235,14 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         check(getattr(r, name) >= 0, name, f"{name} must be >= 0 (got {getattr(r, name)})")
     for name in ("val_every", "ckpt_every", "log_every"):
         check(getattr(r, name) >= 1, name, f"{name} must be >= 1 (got {getattr(r, name)})")
+    if r.init and r.model_overrides and Path(r.init).is_file():
+        try:
+            old = config_from_dict(read_metadata(r.init)["config"]).as_dict()
+        except (SslangError, KeyError, ValueError, TypeError):
+            old = None  # refused with its own message when the checkpoint loads
+        if old is not None:
+            refused = _refused_override(r.init, old, r.model_overrides)
+            check(refused is None, "model_overrides", refused or "")
     return r
 
 
@@ -575,18 +586,27 @@ def _truncate_metrics(path: Path, step: int) -> None:
 _GROWABLE = {"value_features": True, "dropout": None}
 
 
+def _refused_override(init: str, old: Mapping[str, Any], overrides: Mapping[str, Any]) -> str | None:
+    """Why a fine-tune from ``init`` (whose model config is ``old``) cannot take these ``[model]``
+    keys, or None: only those of ``_GROWABLE`` may differ from the checkpoint's."""
+    for k, v in overrides.items():
+        if old.get(k) != v and (k not in _GROWABLE or _GROWABLE[k] not in (None, v)):
+            return (
+                f"--init {init}: its model has {k} = {old.get(k)!r}; a fine-tune cannot make it "
+                f"{v!r} (it may switch on {', '.join(k for k, v in _GROWABLE.items() if v)} and change dropout): "
+                f"drop {k} from the recipe's [model]"
+            )
+    return None
+
+
 def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScriptModel:
     """``model`` with the recipe's ``[model]`` keys applied: only those of ``_GROWABLE``; any other
     key that differs from the checkpoint's config is refused, naming it."""
     old = model.config
+    refused = _refused_override(recipe.init, old.as_dict(), recipe.model_overrides)
+    if refused:
+        raise SslangError(refused)
     changed = {k: v for k, v in recipe.model_overrides.items() if getattr(old, k) != v}
-    for k, v in changed.items():
-        if k not in _GROWABLE or _GROWABLE[k] not in (None, v):
-            raise SslangError(
-                f"--init {recipe.init}: its model has {k} = {getattr(old, k)!r}; a fine-tune cannot make it "
-                f"{v!r} (it may switch on {', '.join(k for k, v in _GROWABLE.items() if v)} and change dropout): "
-                f"drop {k} from the recipe's [model]"
-            )
     if not changed:
         return model
     grown = SceneScriptModel(dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok))
@@ -817,18 +837,19 @@ class RealSlots:
     and of the teacher-forced value error."""
 
     def __init__(self, tokenizer: Tokenizer, device: torch.device | str = "cpu"):
-        n = tokenizer.n_slots
         self.offset = int(getattr(tokenizer, "value_offset", tokenizer.vocab_size))
         self.width = tokenizer.vocab_size - self.offset
-        res, size = torch.zeros(n), torch.zeros(n, dtype=torch.int64)
+        # A bin is a distance only in the real fields whose values are the shared value tokens.
+        table = value_table(tokenizer)
+        shared = (table[:, 4] >= 0) & (table[:, 0] == self.offset)
+        res = torch.where(shared, table[:, 3], 0.0).float()
+        size = torch.where(shared, table[:, 1], 0.0).long()
         #: the commands, sorted, and per slot the index of its command (-1: not a field's slot)
         self.commands = sorted(tokenizer.fields)
-        command = torch.full((n,), -1, dtype=torch.int64)
+        command = torch.full((tokenizer.n_slots,), -1, dtype=torch.int64)
         for c, name in enumerate(self.commands):
             for f in tokenizer.fields[name]:
                 command[f.slot] = c
-                if f.kind == "real" and f.first_token == self.offset and isinstance(f.param.type, Real):
-                    res[f.slot], size[f.slot] = f.param.type.resolution, f.size
         self.resolution, self.size, self.command = res.to(device), size.to(device), command.to(device)
 
     def select(self, slots: torch.Tensor) -> torch.Tensor:

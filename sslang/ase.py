@@ -192,8 +192,9 @@ def _columns(path: Path, want: tuple[str, ...], optional: tuple[str, ...] = ()) 
     cells = first.split(",")
     text_cols = [i for i, v in enumerate(cells) if not _is_number(v)]
     keep = [i for i in range(len(header)) if i not in text_cols]
-    if text_cols:  # (graph_uid): loadtxt skips them, 3x faster than cutting them out of the text first
-        if body.count(",") != (body.count("\n") + 1) * (len(header) - 1):
+    rows = body.count("\n") + 1
+    if text_cols:  # (graph_uid): loadtxt skips them, about 2x faster than cutting them out of the text first
+        if body.count(",") != rows * (len(header) - 1):
             raise SslangError(f"{path}: rows do not all have {len(header)} columns")
         try:
             table = np.loadtxt(io.StringIO(body), delimiter=",", usecols=keep, ndmin=2, comments=None)
@@ -204,7 +205,7 @@ def _columns(path: Path, want: tuple[str, ...], optional: tuple[str, ...] = ()) 
         if values.size % len(keep):
             raise SslangError(f"{path}: rows do not all have {len(header)} columns")
         table = values.reshape(-1, len(keep))
-    if table.shape[0] != body.count("\n") + 1:
+    if table.shape[0] != rows:
         raise SslangError(f"{path}: malformed rows (a value that is not a number?)")
     out = {}
     for name in (*want, *optional):

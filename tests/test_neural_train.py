@@ -280,6 +280,11 @@ def test_a_fine_tune_can_switch_on_value_features_and_nothing_else(rooms, tmp_pa
         assert torch.equal(grown(vox, toks, slots), base.model(vox, toks, slots))
     with pytest.raises(SslangError, match=r"its model has d_model = 32; a fine-tune cannot make it 64.*drop d_model"):
         _grown(base.model, recipe_from("tiny", {"model_overrides": {"d_model": 64}}), tok)
+    # From a recipe file, the refusal comes as the recipe is read, located at its [model] table.
+    f = tmp_path / "r.toml"
+    f.write_text(f'init = "{tmp_path / "base" / "model.safetensors"}"\n\n[model]\npreset = "tiny"\nd_model = 64\n')
+    with pytest.raises(SslangError, match=r"r\.toml:3:1: error: --init .*d_model = 32; a fine-tune cannot make it 64"):
+        recipe_from(f)
 
     out = tmp_path / "ft"
     init = str(tmp_path / "base" / "model.safetensors")
