@@ -24,6 +24,7 @@ and resumes bit for bit.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 from collections.abc import Sequence
@@ -158,6 +159,7 @@ class SceneDataset(torch.utils.data.Dataset):
         cache_dir: str | Path | None = None,
         progress: bool = False,
         order: str = "canonical",
+        min_seen: float = 0.0,
     ):
         if order not in ORDERS:
             raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {order!r})")
@@ -172,6 +174,9 @@ class SceneDataset(torch.utils.data.Dataset):
         self.cache = Path(cache_dir) if cache_dir is not None else cache_root()
         self.entries: list[_Entry] = []
         self.skipped: list[tuple[str, str]] = []
+        self.min_seen = min_seen
+        #: scenes left out by ``min_seen``: (folder, share of walls, doors and windows the scan sees)
+        self.unseen: list[tuple[str, float]] = []
         folders = [Path(f) for f in folders]
         bar = None
         if progress:
@@ -184,6 +189,11 @@ class SceneDataset(torch.utils.data.Dataset):
             except SslangError as e:
                 self.skipped.append((str(f), str(e).splitlines()[0]))
                 entry = None
+            if entry is not None and min_seen > 0:
+                share = self._seen_share(f, entry)
+                if share < min_seen:
+                    self.unseen.append((str(f), share))
+                    entry = None
             if entry is not None:
                 if len(entry.tokens) > self.max_tokens:
                     self.skipped.append((str(f), f"{len(entry.tokens)} tokens > max_tokens {self.max_tokens}"))
@@ -223,6 +233,20 @@ class SceneDataset(torch.utils.data.Dataset):
         with np.load(tfile) as z:
             tokens, slots = z["tokens"], z["slots"]
         return _Entry(folder, vfile, n_voxels, tokens, slots, origin)
+
+    def _seen_share(self, folder: Path, entry: _Entry) -> float:
+        """The share of the scene's walls, doors and windows its (filtered) scan sees, cached."""
+        from sslang.synth.coverage import coverage
+
+        key = entry.voxel_file.stem + "-" + hashlib.sha256((folder / LANGUAGE_FILE).read_bytes()).hexdigest()[:32]
+        sfile = self.cache / "seen" / key[:2] / f"{key}.json"
+        if sfile.is_file():
+            return float(json.loads(sfile.read_text())["share"])
+        f = load_scene_folder(folder, self.language)
+        c = coverage(f.scene, f.points.xyz if f.points is not None else np.zeros((0, 3)))
+        sfile.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(sfile, json.dumps({"share": c.share, "seen": c.seen, "total": c.total}).encode())
+        return c.share
 
     def _ordered(self, scene: Scene) -> Scene:
         # After the augmentation: the order follows the rotated geometry, as the model sees it.

@@ -116,6 +116,13 @@ class Recipe:
     augment: str = field(default="auto", metadata={"help": "Yaw augmentation: auto, any, quarter, none."})
     translate: float = field(default=0.5, metadata={"help": "Augmentation: max xy shift (m)."})
     max_tokens: int = field(default=0, metadata={"help": "Leave out scenes longer than this (0: the profile's cap)."})
+    min_seen: float = field(
+        default=0.0,
+        metadata={
+            "help": "Leave out training scenes whose scan puts points on less than this share of their walls, "
+            "doors and windows (sslang.synth.coverage; 1.0: all of them; 0: keep every scene)."
+        },
+    )
     val_fraction: float = field(default=0.05, metadata={"help": "Held-out fraction when no --val."})
     val_every: int = field(default=250, metadata={"help": "Validate every N steps (and at the end)."})
     val_scenes: int = field(default=16, metadata={"help": "Scenes decoded and scored at each validation."})
@@ -231,6 +238,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         v = getattr(r, name)
         check(v >= 0 and math.isfinite(v), name, f"{name} must be a finite number >= 0 (got {v})")
     check(r.val_fraction < 1, "val_fraction", f"val_fraction must be below 1 (got {r.val_fraction})")
+    check(0 <= r.min_seen <= 1, "min_seen", f"min_seen must be between 0 and 1 (got {r.min_seen})")
     for name in ("warmup", "max_tokens", "val_scenes"):
         check(getattr(r, name) >= 0, name, f"{name} must be >= 0 (got {getattr(r, name)})")
     for name in ("val_every", "ckpt_every", "log_every"):
@@ -679,6 +687,7 @@ def train(
         cache_dir=cache,
         progress=progress and d.main,
         order=recipe.order,
+        min_seen=recipe.min_seen,
     )
     val_set = SceneDataset(
         val_folders, language, recipe.profile, max_tokens=max_tokens, cache_dir=cache, order=recipe.order
@@ -686,6 +695,12 @@ def train(
     if d.main:
         for name, why in train_set.skipped + val_set.skipped:
             print(f"warning: {name}: left out: {why}", file=sys.stderr)
+        if train_set.unseen:
+            print(
+                f"{len(train_set.unseen)} training scene(s) left out: their scan sees less than "
+                f"{recipe.min_seen:.0%} of their walls, doors and windows (--min-seen)",
+                file=sys.stderr,
+            )
     if len(train_set) == 0:
         raise SslangError("no usable training scenes (see the warnings above)")
     if recipe.batch_size % d.world:

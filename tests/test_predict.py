@@ -269,13 +269,14 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
     shipped = importlib.resources.files("sslang.neural") / "shipped"
     stages = {
         name: recipe_from(str(shipped / f"{name}.toml"))
-        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "small")
+        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "small")
     }
     meta = read_metadata(path)
     last = stages["small"]
     assert PRESETS[last.model].as_dict() == meta["config"]
     assert last.order == meta["train_args"]["order"] and last.distance_loss == meta["train_args"]["distance_loss"]
     assert last.steps == meta["step"] == meta["train_args"]["steps"]
+    assert last.min_seen == meta["train_args"]["min_seen"]
 
 
 def test_model_info_prints_the_shipped_figures_rounded():

@@ -59,7 +59,10 @@ def test_ase_layouts_match_the_reference(layouts):
 
 def test_ase_walks_match_the_reference(layouts):
     st = layouts
-    assert all(30.0 <= d <= 60.0 for d in st["duration (s)"].values)
+    # 30-60 s drawn, then on until every wall of every reachable room was come near (real: 35 s for
+    # scene 0, about 58 s on average over ASE)
+    assert min(st["duration (s)"].values) >= 25.0 and max(st["duration (s)"].values) <= 300.0
+    assert 40.0 <= st["duration (s)"].median <= 65.0
     assert 1.2 <= st["speed (m/s, per frame)"].median <= 1.5
     assert -22 <= st["view pitch (°, per frame)"].median <= -16
     assert min(st["view pitch (°, per frame)"].values) <= -45
@@ -85,6 +88,10 @@ def _check_scan(st) -> None:
     assert st["interior door fill (× wall density)"].median < 0.2  # doorways are open
     assert st["share of points > 2 cm behind a wall line"].mean >= 0.05  # recesses, leaves, frames
     assert 0.6 <= st["filter pass share"].mean < 0.97  # a realistic share fails the release's filter
+    # the scan covers its ground truth, as real recordings do (scene 0, scanned along its real
+    # walk, has points on all of it)
+    assert st["share of walls, doors and windows with no points (per scene)"].mean <= 0.05
+    assert st["share of scenes whose scan sees all walls, doors and windows"].mean >= 0.7
     for axis in "xyz":
         assert abs(st[f"filtered min corner − ground truth's, {axis} (m)"].median) <= 0.12
 

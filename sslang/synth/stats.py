@@ -11,7 +11,8 @@ whatever of them a folder has), and measures:
   gap between them), object boxes, layout tokens (ase profile, no boxes);
 - **point cloud**: points before and after the release's filter (pass rate),
   shares within 5 cm of a wall, on the floor and on the ceiling, more than
-  2 cm behind a wall line, wall density at horizontal distances from the walk
+  2 cm behind a wall line, the walls, doors and windows with no points on
+  them (:mod:`~sslang.synth.coverage`), wall density at horizontal distances from the walk
   (points per m² of wall), how full door and window openings are (points per
   m² of opening over the density of the wall around it), the noise columns and the
   filtered cloud's min corner against the ground truth's;
@@ -45,6 +46,7 @@ import numpy as np
 from ..ase import LANGUAGE_FILE, POINTS_FILE, TRAJECTORY_FILE, load_scene_folder
 from ..errors import SslangError
 from ..mesh.context import is_wall_like, wall_loops
+from .coverage import coverage
 from .walk import RGB_AXIS, rooms_of, view_directions
 
 if TYPE_CHECKING:
@@ -377,6 +379,10 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
     for f in frames:
         dist = np.minimum(dist, _wall_distance(f, xyz))
     st.add(g, "share of points within 5 cm of a wall", float(np.mean(dist < 0.05)))
+    seen = coverage(scene, xyz)
+    if seen.total:
+        st.add(g, "share of walls, doors and windows with no points (per scene)", 1.0 - seen.share)
+        st.add(g, "share of scenes whose scan sees all walls, doors and windows", float(not seen.unseen))
     rooms = [poly for poly, _ in rooms_of(scene)]
     walls = _walls(scene)
     if rooms and walls:

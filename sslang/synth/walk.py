@@ -73,6 +73,7 @@ class WalkOptions:
     tall: float = 1.3  # m: objects taller than this are walked around
     duration: tuple[float, float] = (30.0, 60.0)  # wander: s
     clearance: float = 0.3  # wander: m from the walls of the points it walks to
+    reach: float = 4.0  # wander: m; past its duration, the walk goes on until it came this near every wall
     stride: float = 4.5  # wander: m, at most this far to the next point it walks to
     p_leave: float = 0.2  # wander: after three points in a room, the chance it goes through a door next
     pitch: float = -18.0  # wander: degrees, the view's usual pitch
@@ -350,22 +351,51 @@ def _wander(scene: Scene, rng: np.random.Generator, opts: WalkOptions) -> Trajec
         here = q if q is not None else np.asarray(rooms[k][0].representative_point().coords[0])
     path = [here]
     length, in_room = 0.0, 0
-    while length < budget:
+    # Real recordings cover their scene (scanned along its real walk, scene 0 has points on every
+    # wall, door and window): past the drawn duration the walk goes on until it has come within
+    # ``reach`` of every stretch of wall of every room it can reach through doors.
+    todo = [_wall_marks(poly) for poly, _ in rooms]
+    reachable = _component(graph, k)
+    most = opts.max_seconds * pace
+    extended = False
+
+    def mark(q: np.ndarray) -> None:
+        if len(todo[k]):
+            todo[k] = todo[k][np.hypot(*(todo[k] - q).T) > opts.reach]
+
+    def needs(r: int) -> bool:
+        return r in reachable and len(todo[r]) > 0
+
+    def door_out() -> tuple[int, np.ndarray]:
+        # towards the nearest room with wall not yet come near, else any neighbour
+        towards = _towards(graph, k, needs)
+        options = [(n, c) for n, c in graph[k] if n == towards] if towards is not None else graph[k]
+        return options[int(rng.integers(len(options)))]
+
+    mark(here)
+    while length < budget or (any(needs(r) for r in reachable) and length < most):
         nbrs = graph[k]
+        extended = extended or length >= budget
         leave = nbrs and in_room >= 3 and rng.random() < opts.p_leave
+        if extended:  # covering: leave once this room's walls have all been come near
+            leave = bool(nbrs) and not needs(k)
         if leave:
-            n, c = nbrs[int(rng.integers(len(nbrs)))]
+            n, c = door_out()
             steps = [c + _into(rooms[k][0], c) * 0.7, c, c + _into(rooms[n][0], c) * 0.7]
             k, in_room = n, 0
         else:
-            target = None
+            target, best = None, np.inf
             for _try in range(25):
                 q = _inside(free[k], rng)
                 if q is None:
                     break
                 if 1.2 < np.hypot(*(q - here)) < opts.stride and corridor[k].contains(LineString([here, q])):
-                    target = q
-                    break
+                    if not extended or not len(todo[k]):
+                        target = q
+                        break
+                    gap = float(np.min(np.hypot(*(todo[k] - q).T)))  # covering: towards what is left
+                    if gap < best:
+                        target, best = q, gap
             if target is None:
                 if not nbrs:
                     if len(path) > 1:
@@ -373,7 +403,7 @@ def _wander(scene: Scene, rng: np.random.Generator, opts: WalkOptions) -> Trajec
                     target = np.asarray(rooms[k][0].centroid.coords[0])
                     steps = [target]
                 else:
-                    n, c = nbrs[int(rng.integers(len(nbrs)))]
+                    n, c = door_out()
                     steps = [c + _into(rooms[k][0], c) * 0.7, c, c + _into(rooms[n][0], c) * 0.7]
                     k, in_room = n, 0
             else:
@@ -383,8 +413,50 @@ def _wander(scene: Scene, rng: np.random.Generator, opts: WalkOptions) -> Trajec
             length += float(np.hypot(*(q - path[-1])))
             path.append(q)
             here = q
+        mark(here)
     xy = _chaikin(np.asarray(path, dtype=float), 4)
+    if extended:  # walked on to cover the scene: keep the whole path
+        duration = opts.max_seconds
     return _timed_wander(xy, scene, rng, opts, duration, pace, blocked)
+
+
+def _component(graph: dict[int, list[tuple[int, np.ndarray]]], start: int) -> set[int]:
+    """The rooms reachable from ``start`` through doors."""
+    seen, todo = {start}, [start]
+    while todo:
+        for n, _ in graph[todo.pop()]:
+            if n not in seen:
+                seen.add(n)
+                todo.append(n)
+    return seen
+
+
+def _towards(graph: dict[int, list[tuple[int, np.ndarray]]], start: int, wanted) -> int | None:
+    """The neighbour of ``start`` on a shortest door path to a room ``wanted(room)`` (None: none)."""
+    first: dict[int, int] = {}
+    frontier = []
+    for n, _ in graph[start]:
+        if n not in first and n != start:
+            first[n] = n
+            frontier.append(n)
+    while frontier:
+        nxt = []
+        for r in frontier:
+            if wanted(r):
+                return first[r]
+            for n, _ in graph[r]:
+                if n not in first and n != start:
+                    first[n] = first[r]
+                    nxt.append(n)
+        frontier = nxt
+    return None
+
+
+def _wall_marks(poly: Polygon, spacing: float = 2.0) -> np.ndarray:
+    """Points along a room's outline, at most ``spacing`` apart: what a covering walk comes near."""
+    ring = poly.exterior
+    n = max(1, math.ceil(ring.length / spacing))
+    return np.array([ring.interpolate(i * ring.length / n).coords[0] for i in range(n)])
 
 
 def _inside(poly, rng: np.random.Generator) -> np.ndarray | None:
