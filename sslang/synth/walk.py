@@ -363,8 +363,8 @@ def _wander(scene: Scene, rng: np.random.Generator, opts: WalkOptions) -> Trajec
         if len(todo[k]):
             todo[k] = todo[k][np.hypot(*(todo[k] - q).T) > opts.reach]
 
-    def needs(r: int) -> bool:
-        return r in reachable and len(todo[r]) > 0
+    def needs(r: int) -> bool:  # _towards only walks rooms reachable from here
+        return len(todo[r]) > 0
 
     def door_out() -> tuple[int, np.ndarray]:
         # towards the nearest room with wall not yet come near, else any neighbour
