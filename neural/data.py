@@ -23,6 +23,7 @@ and resumes bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -160,6 +161,7 @@ class SceneDataset(torch.utils.data.Dataset):
         progress: bool = False,
         order: str = "canonical",
         min_seen: float = 0.0,
+        workers: int = 1,
     ):
         if order not in ORDERS:
             raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {order!r})")
@@ -183,17 +185,20 @@ class SceneDataset(torch.utils.data.Dataset):
             from tqdm import tqdm
 
             bar = tqdm(total=len(folders), unit="scene", desc="data", dynamic_ncols=True, leave=False)
+        if workers > 1 and len(folders) > 1:
+            self._prewarm(folders, workers, bar)
+            if bar is not None:  # the loop below now reads the cache: quick, no bar needed
+                bar.close()
+                bar = None
         for f in folders:
             try:
-                entry = self._prepare(f)
+                entry, share = self._prepare(f, seen=min_seen > 0)
             except SslangError as e:
                 self.skipped.append((str(f), str(e).splitlines()[0]))
+                entry, share = None, None
+            if entry is not None and share is not None and share < min_seen:
+                self.unseen.append((str(f), share))
                 entry = None
-            if entry is not None and min_seen > 0:
-                share = self._seen_share(f, entry)
-                if share < min_seen:
-                    self.unseen.append((str(f), share))
-                    entry = None
             if entry is not None:
                 if len(entry.tokens) > self.max_tokens:
                     self.skipped.append((str(f), f"{len(entry.tokens)} tokens > max_tokens {self.max_tokens}"))
@@ -205,15 +210,43 @@ class SceneDataset(torch.utils.data.Dataset):
             bar.close()
 
     # -- caching -------------------------------------------------------------------------
-    def _prepare(self, folder: Path) -> _Entry:
+    def _prewarm(self, folders: list[Path], workers: int, bar: Any) -> None:
+        """Fill the cache for ``folders`` in ``workers`` forked processes (a language cannot be
+        pickled: the children inherit this dataset). Where fork is not available, nothing is done
+        and the caller's loop prepares the scenes in this process."""
+        import multiprocessing
+
+        global _PREWARMING
+        if "fork" not in multiprocessing.get_all_start_methods():
+            return
+        _PREWARMING = (self, self.min_seen > 0)
+        try:
+            ctx = multiprocessing.get_context("fork")
+            with ctx.Pool(min(workers, len(folders))) as pool:
+                for _ in pool.imap_unordered(_prewarm_one, folders, chunksize=8):
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            _PREWARMING = None
+
+    def _prepare(self, folder: Path, *, seen: bool = False) -> tuple[_Entry, float | None]:
+        """The scene's cached voxels and tokens, and with ``seen`` the share of its walls, doors
+        and windows its (filtered) scan sees; the cloud is read at most once, and not at all when
+        everything is cached."""
         pts = folder / POINTS_FILE
         if not pts.is_file():
             pts = folder / "semidense_points.csv"
         lang_file = folder / LANGUAGE_FILE
+        for need, name in ((pts, POINTS_FILE), (lang_file, LANGUAGE_FILE)):
+            if not need.is_file():
+                raise SslangError(f"{folder}: no {name}")
         vkey = _file_key(pts)
+        text_key = hashlib.sha256(lang_file.read_bytes()).hexdigest()[:32]
+        loaded = None
         vfile = self.cache / "voxels" / vkey[:2] / f"{vkey}.npz"
         if not vfile.is_file():
-            cloud = load_scene_folder(folder, self.language).points
+            loaded = load_scene_folder(folder, self.language)
+            cloud = loaded.points
             if cloud is None or len(cloud) == 0:
                 raise SslangError(f"{folder}: no confident points")
             v = voxelize(cloud.xyz)
@@ -222,31 +255,31 @@ class SceneDataset(torch.utils.data.Dataset):
         with np.load(vfile) as z:
             origin = z["origin"]
             n_voxels = len(z["coords"])
-        text_key = hashlib.sha256(lang_file.read_bytes()).hexdigest()[:32]
         tdir = self.cache / "tokens" / f"{self.language.hash[:16]}-{self.profile}-{self.order}"
         tfile = tdir / f"{text_key}-{vkey}.npz"
         if not tfile.is_file():
-            scene = self._ordered(self.language.read_file(lang_file))
+            scene = self._ordered(loaded.scene if loaded is not None else self.language.read_file(lang_file))
             seq = self.tokenizer.tokenize(scene, origin=tuple(origin))
             tdir.mkdir(parents=True, exist_ok=True)
             _save_npz(tfile, tokens=seq.tokens, slots=seq.slots)
         with np.load(tfile) as z:
             tokens, slots = z["tokens"], z["slots"]
-        return _Entry(folder, vfile, n_voxels, tokens, slots, origin)
+        share = None
+        if seen:
+            sfile = self.cache / "seen" / vkey[:2] / f"{vkey}-{text_key}.json"
+            if sfile.is_file():
+                share = float(json.loads(sfile.read_text())["share"])
+            else:
+                from sslang.synth.coverage import coverage
 
-    def _seen_share(self, folder: Path, entry: _Entry) -> float:
-        """The share of the scene's walls, doors and windows its (filtered) scan sees, cached."""
-        from sslang.synth.coverage import coverage
-
-        key = entry.voxel_file.stem + "-" + hashlib.sha256((folder / LANGUAGE_FILE).read_bytes()).hexdigest()[:32]
-        sfile = self.cache / "seen" / key[:2] / f"{key}.json"
-        if sfile.is_file():
-            return float(json.loads(sfile.read_text())["share"])
-        f = load_scene_folder(folder, self.language)
-        c = coverage(f.scene, f.points.xyz if f.points is not None else np.zeros((0, 3)))
-        sfile.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(sfile, json.dumps({"share": c.share, "seen": c.seen, "total": c.total}).encode())
-        return c.share
+                if loaded is None:
+                    loaded = load_scene_folder(folder, self.language)
+                xyz = loaded.points.xyz if loaded.points is not None else np.zeros((0, 3))
+                c = coverage(loaded.scene, xyz)
+                sfile.parent.mkdir(parents=True, exist_ok=True)
+                write_atomic(sfile, json.dumps({"share": c.share, "seen": c.seen, "total": c.total}).encode())
+                share = c.share
+        return _Entry(folder, vfile, n_voxels, tokens, slots, origin), share
 
     def _ordered(self, scene: Scene) -> Scene:
         # After the augmentation: the order follows the rotated geometry, as the model sees it.
@@ -297,6 +330,17 @@ class SceneDataset(torch.utils.data.Dataset):
             "origin": np.asarray(origin, dtype=np.float64),
             "name": str(e.folder),
         }
+
+
+#: The dataset a forked prewarm worker prepares scenes for, and whether it checks coverage.
+_PREWARMING: tuple[SceneDataset, bool] | None = None
+
+
+def _prewarm_one(folder: Path) -> None:
+    ds, seen = _PREWARMING  # type: ignore[misc]
+    # Whatever fails here, the parent prepares again, and reports it there as a left-out scene.
+    with contextlib.suppress(Exception):
+        ds._prepare(folder, seen=seen)
 
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:

@@ -123,6 +123,13 @@ class Recipe:
             "doors and windows (sslang.synth.coverage; 1.0: all of them; 0: keep every scene)."
         },
     )
+    workers: int = field(
+        default=1,
+        metadata={
+            "help": "Processes that prepare scenes not yet in the cache (voxels, tokens, coverage) before "
+            "training starts; the results, and the run, do not depend on it."
+        },
+    )
     val_fraction: float = field(default=0.05, metadata={"help": "Held-out fraction when no --val."})
     val_every: int = field(default=250, metadata={"help": "Validate every N steps (and at the end)."})
     val_scenes: int = field(default=16, metadata={"help": "Scenes decoded and scored at each validation."})
@@ -239,6 +246,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         check(v >= 0 and math.isfinite(v), name, f"{name} must be a finite number >= 0 (got {v})")
     check(r.val_fraction < 1, "val_fraction", f"val_fraction must be below 1 (got {r.val_fraction})")
     check(0 <= r.min_seen <= 1, "min_seen", f"min_seen must be between 0 and 1 (got {r.min_seen})")
+    check(r.workers >= 1, "workers", f"workers must be at least 1 (got {r.workers})")
     for name in ("warmup", "max_tokens", "val_scenes"):
         check(getattr(r, name) >= 0, name, f"{name} must be >= 0 (got {getattr(r, name)})")
     for name in ("val_every", "ckpt_every", "log_every"):
@@ -688,9 +696,16 @@ def train(
         progress=progress and d.main,
         order=recipe.order,
         min_seen=recipe.min_seen,
+        workers=recipe.workers,
     )
     val_set = SceneDataset(
-        val_folders, language, recipe.profile, max_tokens=max_tokens, cache_dir=cache, order=recipe.order
+        val_folders,
+        language,
+        recipe.profile,
+        max_tokens=max_tokens,
+        cache_dir=cache,
+        order=recipe.order,
+        workers=recipe.workers,
     )
     if d.main:
         for name, why in train_set.skipped + val_set.skipped:

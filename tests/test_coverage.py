@@ -138,3 +138,25 @@ def test_train_min_seen_leaves_out_scenes_whose_scan_misses_ground_truth(tmp_pat
     again = SceneDataset([full, part], lang, min_seen=0.7, cache_dir=cache)
     assert len(again) == 2 and again.unseen == []
     assert len(SceneDataset([full, part], lang, cache_dir=cache)) == 2  # off by default
+
+
+def test_dataset_workers_prepare_the_same_cache_and_scenes(tmp_path):
+    pytest.importorskip("torch")
+    from sslang.neural.data import SceneDataset, toy_room
+
+    lang = load_language()
+    folders = [toy_room(tmp_path / "d" / f"r{i}", 3.0 + i, 3.0, door=bool(i % 2), seed=i) for i in range(5)]
+    broken = tmp_path / "d" / "broken"
+    broken.mkdir()
+    (broken / "ase_scene_language.txt").write_text("make_wall, id=0\n")  # no points, bad program
+    one = SceneDataset([*folders, broken], lang, min_seen=1.0, cache_dir=tmp_path / "c1")
+    two = SceneDataset([*folders, broken], lang, min_seen=1.0, cache_dir=tmp_path / "c2", workers=2)
+    assert two.names() == one.names() and len(one) == 5
+    assert two.skipped == one.skipped == [(str(broken), f"{broken}: no semidense_points.csv.gz")]
+    for a, b in zip(one.entries, two.entries, strict=True):
+        assert np.array_equal(a.tokens, b.tokens) and np.array_equal(a.slots, b.slots) and a.n_voxels == b.n_voxels
+
+    def files(root):
+        return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+
+    assert files(tmp_path / "c2") == files(tmp_path / "c1") and len(files(tmp_path / "c1")) == 15

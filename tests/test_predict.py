@@ -269,7 +269,7 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
     shipped = importlib.resources.files("sslang.neural") / "shipped"
     stages = {
         name: recipe_from(str(shipped / f"{name}.toml"))
-        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "small")
+        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "ase8", "small")
     }
     meta = read_metadata(path)
     last = stages["small"]
@@ -312,7 +312,12 @@ def test_drafting_writes_the_same_scenes_and_defaults_to_the_models_draft(tmp_pa
         r = run("predict", folder, "-o", out, "--draft", draft, "-q")
         assert r.exit_code == 0, r.output
         texts.append(out.read_text(encoding="utf-8"))
-    assert texts[0] == texts[1] == texts[2] and "make_wall" in texts[0]
+    # The same tokens; the log-probabilities of a drafted call (several positions at once) may
+    # differ from one position at a time in the last float bits, so they are compared as numbers.
+    logp = re.compile(r"logp=(-?[0-9.e+-]+)")
+    assert len({logp.sub("logp=", t) for t in texts}) == 1 and "make_wall" in texts[0]
+    values = [np.array([float(v) for v in logp.findall(t)]) for t in texts]
+    assert len(values[0]) > 0 and all(np.allclose(v, values[0], rtol=1e-4, atol=1e-5) for v in values)
 
 
 def test_prefix_completes_the_known_walls(tiny_ckpt, scenes, tmp_path):
