@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sslang.mesh.geometry import Part, prism
+from sslang.mesh.geometry import Part, cubic_bezier, prism
 from sslang.synth.draft import Sampler, rounded
 
 #: Samples along the centreline.
@@ -14,8 +14,7 @@ SAMPLES = 48
 def centreline(e, samples: int = SAMPLES) -> np.ndarray:
     """Points of the Bezier centreline, (samples, 2)."""
     p = np.array([[e["a_x"], e["a_y"]], [e["c1_x"], e["c1_y"]], [e["c2_x"], e["c2_y"]], [e["b_x"], e["b_y"]]])
-    t = np.linspace(0.0, 1.0, samples)[:, None]
-    return (1 - t) ** 3 * p[0] + 3 * (1 - t) ** 2 * t * p[1] + 3 * (1 - t) * t**2 * p[2] + t**3 * p[3]
+    return cubic_bezier(*p, np.linspace(0.0, 1.0, samples)[:, None])
 
 
 def curved_wall(e, ctx) -> Part | None:

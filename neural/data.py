@@ -219,7 +219,7 @@ class SceneDataset(torch.utils.data.Dataset):
         global _PREWARMING
         if "fork" not in multiprocessing.get_all_start_methods():
             return
-        _PREWARMING = (self, self.min_seen > 0)
+        _PREWARMING = self
         try:
             ctx = multiprocessing.get_context("fork")
             with ctx.Pool(min(workers, len(folders))) as pool:
@@ -332,15 +332,15 @@ class SceneDataset(torch.utils.data.Dataset):
         }
 
 
-#: The dataset a forked prewarm worker prepares scenes for, and whether it checks coverage.
-_PREWARMING: tuple[SceneDataset, bool] | None = None
+#: The dataset a forked prewarm worker prepares scenes for.
+_PREWARMING: SceneDataset | None = None
 
 
 def _prewarm_one(folder: Path) -> None:
-    ds, seen = _PREWARMING  # type: ignore[misc]
+    ds = _PREWARMING
     # Whatever fails here, the parent prepares again, and reports it there as a left-out scene.
     with contextlib.suppress(Exception):
-        ds._prepare(folder, seen=seen)
+        ds._prepare(folder, seen=ds.min_seen > 0)  # type: ignore[union-attr]
 
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:

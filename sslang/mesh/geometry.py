@@ -44,6 +44,7 @@ __all__ = [
     "as_parts",
     "box",
     "box_faces",
+    "cubic_bezier",
     "cylinder",
     "euler_matrix",
     "frame_matrix",
@@ -309,6 +310,18 @@ def prism(polygon: Sequence[Sequence[float]], z0: float, height: float) -> Part:
     if _area(pts) < 0:
         pts.reverse()
     return Part("prism", _snap3((0.0, 0.0, height)), _snap3((0.0, 0.0, z0)), IDENTITY, tuple(pts))
+
+
+def cubic_bezier(a: np.ndarray, c1: np.ndarray, c2: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points of the cubic Bezier a→b with controls c1, c2 at parameters ``t`` ([K, 1] against
+    [D] points gives [K, D]): the centreline of a curved wall, for its solid, its metric corners
+    and its coverage.
+
+    >>> cubic_bezier(np.zeros(2), np.array([0.0, 1.0]), np.array([1.0, 1.0]), np.array([1.0, 0.0]),
+    ...              np.array([[0.0], [0.5], [1.0]])).tolist()
+    [[0.0, 0.0], [0.5, 0.75], [1.0, 0.0]]
+    """
+    return (1 - t) ** 3 * a + 3 * (1 - t) ** 2 * t * c1 + 3 * (1 - t) * t**2 * c2 + t**3 * b
 
 
 def yaw_matrix(angle: float) -> Matrix:

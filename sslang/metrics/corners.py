@@ -32,6 +32,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..mesh.geometry import cubic_bezier
 from ..scene import Entity, Scene
 
 __all__ = ["LAYOUT_CLASSES", "ORDERED_CLASSES", "entity_points", "layout_class", "layout_points"]
@@ -105,7 +106,7 @@ def entity_points(
     if cmd == "make_curved_wall":
         t = _CURVE_SAMPLES[:, None]
         a, c1, c2, b = (np.array([p[f"{k}_x"], p[f"{k}_y"]], dtype=float) for k in ("a", "c1", "c2", "b"))
-        xy = (1 - t) ** 3 * a + 3 * (1 - t) ** 2 * t * c1 + 3 * (1 - t) * t**2 * c2 + t**3 * b
+        xy = cubic_bezier(a, c1, c2, b, t)
         z = (1 - t) * float(p["a_z"]) + t * float(p["b_z"])
         base = np.hstack([xy, z])
         return np.vstack([base, base + _Z * float(p["height"])])

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..mesh.context import is_wall_like
+from ..mesh.geometry import cubic_bezier
 
 if TYPE_CHECKING:
     from ..scene import Entity, Scene
@@ -68,8 +69,7 @@ def _floor_line(e: Entity) -> np.ndarray:
         return np.stack([a, b])
     c1 = np.array([e["c1_x"], e["c1_y"]], dtype=float)
     c2 = np.array([e["c2_x"], e["c2_y"]], dtype=float)
-    t = np.linspace(0.0, 1.0, 17)[:, None]
-    return (1 - t) ** 3 * a + 3 * (1 - t) ** 2 * t * c1 + 3 * (1 - t) * t**2 * c2 + t**3 * b
+    return cubic_bezier(a, c1, c2, b, np.linspace(0.0, 1.0, 17)[:, None])
 
 
 def _polyline_coords(line: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
