@@ -68,6 +68,19 @@ def value_table(tokenizer: Tokenizer) -> torch.Tensor:
     return table
 
 
+def _linear(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``m(x)`` for a linear layer, without ``nn.Module.__call__`` for a plain ``nn.Linear``: at the
+    shipped size a decode step's products take microseconds, and the call's hook machinery cost as
+    much again (forward hooks on the decoder's inner layers therefore do not run)."""
+    if type(m) is nn.Linear:
+        return F.linear(x, m.weight, m.bias)
+    return m.forward(x)  # e.g. an Int8Linear (sslang.neural.quantize)
+
+
+def _layer_norm(n: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    return F.layer_norm(x, n.normalized_shape, n.weight, n.bias, n.eps)
+
+
 class _Attention(nn.Module):
     def __init__(self, d_model: int, n_heads: int, cross: bool):
         super().__init__()
@@ -84,20 +97,22 @@ class _Attention(nn.Module):
             self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
         self.out = nn.Linear(d_model, d_model)
 
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, t, d = x.shape
-        return x.view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
+    def _heads(self, x: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
+        """[B, T, n·d] (n projections side by side) → n views [B, H, T, e]."""
+        b, t, _ = x.shape
+        return x.view(b, t, n, self.n_heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
 
     def _merge(self, x: torch.Tensor) -> torch.Tensor:
         b, h, t, e = x.shape
-        return self.out(x.transpose(1, 2).reshape(b, t, h * e))
+        return _linear(self.out, x.transpose(1, 2).reshape(b, t, h * e))
 
     def memory_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        k, v = self.kv(memory).chunk(2, dim=-1)
-        return self._heads(k), self._heads(v)
+        # Contiguous, once per scene: attention over strided views took twice as long each step.
+        k, v = self._heads(_linear(self.kv, memory), 2)
+        return k.contiguous(), v.contiguous()
 
     def self_attend(self, x: torch.Tensor, cache: KVCache | RowCache | None = None, layer: int = 0) -> torch.Tensor:
-        q, k, v = (self._heads(z) for z in self.qkv(x).chunk(3, dim=-1))
+        q, k, v = self._heads(_linear(self.qkv, x), 3)
         n = q.shape[2]
         mask = None
         if cache is not None:
@@ -118,7 +133,7 @@ class _Attention(nn.Module):
         self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor | None
     ) -> torch.Tensor:
         """``mask``: [B, 1, 1, M] (True: a real memory token), or None when none is padding."""
-        q = self._heads(self.q(x))
+        [q] = self._heads(_linear(self.q, x), 1)
         return self._merge(F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask))
 
 
@@ -145,9 +160,16 @@ class DecoderLayer(nn.Module):
     ) -> torch.Tensor:
         """``memory_mask``: [B, 1, 1, M] or None (see :func:`attention_mask`); with ``cache``, this
         layer's (number ``layer``) self-attention keys and values are appended to it."""
-        x = x + self.dropout(self.self_attn.self_attend(self.norm1(x), cache, layer))
-        x = x + self.dropout(self.cross_attn.cross_attend(self.norm2(x), memory_kv, memory_mask))
-        return x + self.dropout(self.mlp(self.norm3(x)))
+        drop = self.dropout if self.training and self.dropout.p > 0 else _identity
+        x = x + drop(self.self_attn.self_attend(_layer_norm(self.norm1, x), cache, layer))
+        x = x + drop(self.cross_attn.cross_attend(_layer_norm(self.norm2, x), memory_kv, memory_mask))
+        up, act, down = self.mlp
+        h = F.gelu(_linear(up, _layer_norm(self.norm3, x)), approximate=act.approximate)
+        return x + drop(_linear(down, h))
+
+
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    return x
 
 
 def attention_mask(memory_mask: torch.Tensor) -> torch.Tensor | None:
@@ -409,6 +431,13 @@ class Decoder(nn.Module):
     def memory_kv(self, memory: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [layer.cross_attn.memory_kv(memory) for layer in self.layers]
 
+    def _logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The final norm and the head MLP (its layers called as functions: see ``_linear``)."""
+        x = _layer_norm(self.norm, x)
+        for m in self.head:
+            x = F.relu(x) if type(m) is nn.ReLU else _linear(m, x)
+        return x
+
     def forward(
         self, tokens: torch.Tensor, slots: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor
     ) -> torch.Tensor:
@@ -417,7 +446,7 @@ class Decoder(nn.Module):
         mask = attention_mask(memory_mask)
         for layer in self.layers:
             x = layer(x, layer.cross_attn.memory_kv(memory), mask)
-        return self.head(self.norm(x))
+        return self._logits(x)
 
     def new_cache(
         self, memory: torch.Tensor, memory_mask: torch.Tensor, *, memory_rows: torch.Tensor | None = None
@@ -435,7 +464,7 @@ class Decoder(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, cache.memory_kv[i], cache.attn_mask, cache, i)
         cache.length += tokens.shape[1]
-        return self.head(self.norm(x))
+        return self._logits(x)
 
     def new_row_cache(self, rows: int) -> RowCache:
         """An empty :class:`RowCache` of ``rows`` rows (continuous batching); start each with :meth:`admit`."""
@@ -460,4 +489,4 @@ class Decoder(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, (cache.memory_k[i], cache.memory_v[i]), cache.attn_mask, cache, i)
         cache.lengths += 1
-        return self.head(self.norm(x[:, 0]))
+        return self._logits(x[:, 0])

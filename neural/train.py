@@ -127,7 +127,8 @@ class Recipe:
         default=1,
         metadata={
             "help": "Processes that prepare scenes not yet in the cache (voxels, tokens, coverage) before "
-            "training starts; the results, and the run, do not depend on it."
+            "training starts; the results, and the run, do not depend on it. They are forked: where the "
+            "system cannot fork (Windows), the scenes are prepared in this one process."
         },
     )
     val_fraction: float = field(default=0.05, metadata={"help": "Held-out fraction when no --val."})

@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 from sslang import load_language  # noqa: E402
 from sslang.automaton import build_automaton  # noqa: E402
 from sslang.decoding import decode  # noqa: E402
-from sslang.neural.decoder import Decoder  # noqa: E402
+from sslang.neural.decoder import Decoder, _layer_norm, _linear  # noqa: E402
 from sslang.neural.model import PRESETS, VoxelBatch, build_model  # noqa: E402
 
 
@@ -190,3 +190,24 @@ def test_value_features_start_at_zero_and_keep_the_cache_exact_once_trained():
             dec.admit(rows, r, mem[r])
         per_row = torch.stack([dec.step_rows(tok_ids[:, i], slots[:, i], rows) for i in range(12)], 1)
     assert torch.allclose(steps, full, atol=1e-5) and torch.allclose(per_row, full, atol=1e-5)
+
+
+def test_layers_called_as_functions_keep_dropout_in_training_and_contiguous_memory():
+    # The decoder calls its linear layers and norms as functions (a decode step is mostly call
+    # overhead at the shipped size): dropout must still act in training and only there, and the
+    # memory keys and values, computed once per scene, are contiguous (attention over strided
+    # views took twice as long a step).
+    torch.manual_seed(0)
+    dec = Decoder(vocab_size=20, n_slots=6, d_model=16, n_layers=2, n_heads=2, max_length=16, dropout=0.5)
+    mem, mask = torch.randn(2, 5, 16), torch.ones(2, 5, dtype=torch.bool)
+    tok, slot = torch.randint(0, 20, (2, 7)), torch.randint(0, 6, (2, 7))
+    dec.train()
+    assert not torch.equal(dec(tok, slot, mem, mask), dec(tok, slot, mem, mask))
+    dec.eval()
+    assert torch.equal(dec(tok, slot, mem, mask), dec(tok, slot, mem, mask))
+    layer = dec.layers[0]
+    ref = layer.mlp(layer.norm3(mem))  # the modules themselves
+    up, act, down = layer.mlp
+    assert torch.allclose(_linear(down, act(_linear(up, _layer_norm(layer.norm3, mem)))), ref, atol=1e-6)
+    cache = dec.new_cache(mem, mask)
+    assert all(k.is_contiguous() and v.is_contiguous() for k, v in cache.memory_kv)

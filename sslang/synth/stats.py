@@ -330,8 +330,9 @@ def _wall_coords(f: _WallFrame, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return r @ f.u, r @ f.n, xyz[:, 2] - f.z0
 
 
-def _wall_distance(f: _WallFrame, xyz: np.ndarray) -> np.ndarray:
-    s, d, z = _wall_coords(f, xyz)
+def _wall_distance(f: _WallFrame, local: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """Distance of points from the wall's face, from their :func:`_wall_coords` ``local``."""
+    s, d, z = local
     ds = np.maximum(0.0, np.maximum(-s, s - f.length))
     dz = np.maximum(0.0, np.maximum(-z, z - f.height))
     return np.sqrt(ds**2 + d**2 + dz**2)
@@ -375,9 +376,11 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
     frames = _frames(scene)
     by_id = dict(zip(ids, frames, strict=True))
     openings = _openings(scene, by_id)
+    # every point in every wall's frame, once: the measures below all read them
+    local = {id(f): _wall_coords(f, xyz) for f in frames}
     dist = np.full(len(xyz), np.inf)
     for f in frames:
-        dist = np.minimum(dist, _wall_distance(f, xyz))
+        dist = np.minimum(dist, _wall_distance(f, local[id(f)]))
     st.add(g, "share of points within 5 cm of a wall", float(np.mean(dist < 0.05)))
     seen = coverage(scene, xyz)
     if seen.total:
@@ -400,7 +403,7 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
     # behind the wall line: within a wall's extent, 2-30 cm on the side away from its room
     behind = np.zeros(len(xyz), dtype=bool)
     for f in frames:
-        s, d, z = _wall_coords(f, xyz)
+        s, d, z = local[id(f)]
         behind |= (s > 0) & (s < f.length) & (z > 0.05) & (z < f.height - 0.05) & (d < -0.02) & (d > -0.3)
     st.add(g, "share of points > 2 cm behind a wall line", float(np.mean(behind)))
     # wall density against the horizontal distance from the walk, and how full openings are
@@ -411,7 +414,7 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
     host_density: dict[int, float] = {}
     for f in frames:
         mine = [(kind, s0, z0, z1, w) for kind, ff, s0, z0, z1, w in openings if ff is f]
-        s, d, z = _wall_coords(f, xyz)
+        s, d, z = local[id(f)]
         on = (np.abs(d) < 0.05) & (s >= 0) & (s <= f.length) & (z >= 0.05) & (z <= f.height - 0.05)
         # a grid over the wall's face: its area at each distance from the walk
         gs, gz = np.meshgrid(np.arange(step / 2, f.length, step), np.arange(0.05 + step / 2, f.height - 0.05, step))
@@ -436,7 +439,7 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
         host_density[id(f)] = int(sel.sum()) / area if area > 0 else 0.0
     for kind, f, s0, oz0, oz1, w in openings:
         wall_density = host_density.get(id(f), 0.0)
-        s, d, z = _wall_coords(f, xyz)
+        s, d, z = local[id(f)]
         m = 0.05
         inside = (np.abs(s - s0) < w / 2 - m) & (z > oz0 + m) & (z < oz1 - m) & (d < 0.02) & (d > -0.15)
         area = max(w - 2 * m, 0.0) * max(oz1 - oz0 - 2 * m, 0.0)
