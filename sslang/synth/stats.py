@@ -376,11 +376,16 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
     frames = _frames(scene)
     by_id = dict(zip(ids, frames, strict=True))
     openings = _openings(scene, by_id)
-    # every point in every wall's frame, once: the measures below all read them
-    local = {id(f): _wall_coords(f, xyz) for f in frames}
+    # Points in each wall's frame, one wall at a time (all at once would hold walls x 3 x points
+    # floats): this pass gives the distance to the walls and what lies behind them, the density
+    # pass below the rest.
     dist = np.full(len(xyz), np.inf)
+    # behind the wall line: within a wall's extent, 2-30 cm on the side away from its room
+    behind = np.zeros(len(xyz), dtype=bool)
     for f in frames:
-        dist = np.minimum(dist, _wall_distance(f, local[id(f)]))
+        s, d, z = local = _wall_coords(f, xyz)
+        dist = np.minimum(dist, _wall_distance(f, local))
+        behind |= (s > 0) & (s < f.length) & (z > 0.05) & (z < f.height - 0.05) & (d < -0.02) & (d > -0.3)
     st.add(g, "share of points within 5 cm of a wall", float(np.mean(dist < 0.05)))
     seen = coverage(scene, xyz)
     if seen.total:
@@ -400,28 +405,23 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
         off = xyz.min(axis=0) - lo
         for axis, v in zip("xyz", off, strict=True):
             st.add(g, f"filtered min corner − ground truth's, {axis} (m)", float(v))
-    # behind the wall line: within a wall's extent, 2-30 cm on the side away from its room
-    behind = np.zeros(len(xyz), dtype=bool)
-    for f in frames:
-        s, d, z = local[id(f)]
-        behind |= (s > 0) & (s < f.length) & (z > 0.05) & (z < f.height - 0.05) & (d < -0.02) & (d > -0.3)
     st.add(g, "share of points > 2 cm behind a wall line", float(np.mean(behind)))
     # wall density against the horizontal distance from the walk, and how full openings are
     if traj is None or not len(traj) or not frames:
         return
     tree = cKDTree(traj.positions[:, :2])
     step = 0.1
-    host_density: dict[int, float] = {}
+    fills: dict[int, float] = {}  # by opening, added below in the openings' order
     for f in frames:
-        mine = [(kind, s0, z0, z1, w) for kind, ff, s0, z0, z1, w in openings if ff is f]
-        s, d, z = local[id(f)]
+        mine = [(i, s0, z0, z1, w) for i, (_kind, ff, s0, z0, z1, w) in enumerate(openings) if ff is f]
+        s, d, z = _wall_coords(f, xyz)
         on = (np.abs(d) < 0.05) & (s >= 0) & (s <= f.length) & (z >= 0.05) & (z <= f.height - 0.05)
         # a grid over the wall's face: its area at each distance from the walk
         gs, gz = np.meshgrid(np.arange(step / 2, f.length, step), np.arange(0.05 + step / 2, f.height - 0.05, step))
         gs, gz = gs.ravel(), gz.ravel()
         free_cell = np.ones(len(gs), dtype=bool)
         free_pt = np.ones(len(s), dtype=bool)
-        for _kind, s0, oz0, oz1, w in mine:
+        for _i, s0, oz0, oz1, w in mine:
             free_cell &= ~((np.abs(gs - s0) < w / 2) & (gz > oz0) & (gz < oz1))
             free_pt &= ~((np.abs(s - s0) < w / 2) & (z > oz0) & (z < oz1))
         cells = f.a + np.outer(gs[free_cell], f.u)
@@ -436,16 +436,15 @@ def _points(st: DatasetStats, scene: Scene, raw: PointCloud, traj: Trajectory | 
                 np.sum(np.abs(dc - c) < 0.25) * step * step,
             )
         area = float(free_cell.sum()) * step * step
-        host_density[id(f)] = int(sel.sum()) / area if area > 0 else 0.0
-    for kind, f, s0, oz0, oz1, w in openings:
-        wall_density = host_density.get(id(f), 0.0)
-        s, d, z = local[id(f)]
+        wall_density = int(sel.sum()) / area if area > 0 else 0.0
         m = 0.05
-        inside = (np.abs(s - s0) < w / 2 - m) & (z > oz0 + m) & (z < oz1 - m) & (d < 0.02) & (d > -0.15)
-        area = max(w - 2 * m, 0.0) * max(oz1 - oz0 - 2 * m, 0.0)
-        if area <= 0 or wall_density <= 0:
-            continue
-        fill = inside.sum() / area / wall_density
+        for i, s0, oz0, oz1, w in mine:  # how full this wall's openings are
+            inside = (np.abs(s - s0) < w / 2 - m) & (z > oz0 + m) & (z < oz1 - m) & (d < 0.02) & (d > -0.15)
+            hole = max(w - 2 * m, 0.0) * max(oz1 - oz0 - 2 * m, 0.0)
+            if hole > 0 and wall_density > 0:
+                fills[i] = inside.sum() / hole / wall_density
+    for i, fill in sorted(fills.items()):
+        kind = openings[i][0]
         st.add(g, f"{kind} fill (× wall density)", fill)
         st.add(g, f"share of {kind}s filled (≥ {FILLED:g}× wall density)", float(fill >= FILLED))
 
