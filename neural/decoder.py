@@ -150,6 +150,15 @@ class DecoderLayer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d_model, d_ff), nn.GELU(), nn.Linear(d_ff, d_model))
         self.dropout = nn.Dropout(dropout)
 
+    @torch.no_grad()
+    def start_as_identity(self) -> None:
+        """Zero the output projections of the three branches, so that the layer passes its input
+        through unchanged: a layer added to a trained decoder leaves its logits as they were, and
+        learns from there (the gradient reaches these projections first, the rest after them)."""
+        for m in (self.self_attn.out, self.cross_attn.out, self.mlp[2]):
+            m.weight.zero_()
+            m.bias.zero_()
+
     def forward(
         self,
         x: torch.Tensor,

@@ -80,7 +80,7 @@ class Recipe:
         default="",
         metadata={
             "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
-            "recipe's [model] may only switch on value_features or change dropout."
+            "recipe's [model] may only switch on value_features, add decoder layers (n_layers) or change dropout."
         },
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
@@ -457,7 +457,7 @@ def validate(
     tok = dataset.tokenizer
     real = RealSlots(tok, device)
     total, count = 0.0, 0
-    errors, error_slots = [], []
+    errors, error_slots, error_values = [], [], []
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
@@ -468,6 +468,7 @@ def validate(
         if sel.any():
             errors.append(real.argmax_error(logits[sel], target[sel], slots[sel]).cpu())
             error_slots.append(slots[sel].cpu())
+            error_values.append(real.value(target[sel], slots[sel]).cpu())
     out: dict[str, Any] = {"val_loss": total / max(count, 1)}
     if errors:
         # Teacher-forced: how far the most likely value is from the true one, given the true prefix.
@@ -489,6 +490,9 @@ def validate(
             for c, name in enumerate(real.commands)
             if (cmd == c).any()
         }
+        # And per field, beside the error of always writing the field's median: a field whose
+        # error sits at that constant's has not been learned (an opening's width, say).
+        out["val_value_error_by_field"] = _errors_by_field(e, torch.cat(error_slots), torch.cat(error_values), real)
     k = min(recipe.val_scenes, len(dataset))
     if k:
         auto = build_automaton(language, dataset.profile)
@@ -598,20 +602,25 @@ def _truncate_metrics(path: Path, step: int) -> None:
 # -- the loop ----------------------------------------------------------------------------------
 
 
-#: Model config keys a fine-tune (``--init``) may change: they add no weights, or add a branch that
-#: starts at zero, so the checkpoint's model is unchanged at step 0.
-_GROWABLE = {"value_features": True, "dropout": None}
+#: Model config keys a fine-tune (``--init``) may change, and which new values it may take: they add
+#: no weights, or add a branch or layers that start at zero (``DecoderLayer.start_as_identity``), so the checkpoint's
+#: model is unchanged at step 0.
+_GROWABLE: dict[str, Any] = {
+    "value_features": lambda old, new: new is True,
+    "n_layers": lambda old, new: isinstance(new, int) and not isinstance(new, bool) and new > old,
+    "dropout": lambda old, new: True,
+}
+_GROWABLE_TEXT = "it may switch on value_features, add decoder layers (a larger n_layers) and change dropout"
 
 
 def _refused_override(init: str, old: Mapping[str, Any], overrides: Mapping[str, Any]) -> str | None:
     """Why a fine-tune from ``init`` (whose model config is ``old``) cannot take these ``[model]``
-    keys, or None: only those of ``_GROWABLE`` may differ from the checkpoint's."""
+    keys, or None: only those of ``_GROWABLE`` may differ from the checkpoint's, as it allows."""
     for k, v in overrides.items():
-        if old.get(k) != v and (k not in _GROWABLE or _GROWABLE[k] not in (None, v)):
+        if old.get(k) != v and (k not in _GROWABLE or not _GROWABLE[k](old.get(k), v)):
             return (
                 f"--init {init}: its model has {k} = {old.get(k)!r}; a fine-tune cannot make it "
-                f"{v!r} (it may switch on {', '.join(k for k, v in _GROWABLE.items() if v)} and change dropout): "
-                f"drop {k} from the recipe's [model]"
+                f"{v!r} ({_GROWABLE_TEXT}): drop {k} from the recipe's [model]"
             )
     return None
 
@@ -628,8 +637,15 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
         return model
     grown = SceneScriptModel(dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok))
     missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
-    # What is missing is the new branch, at its zero start.
-    assert not unexpected and all(k.startswith("decoder.value_projection.") for k in missing), (missing, unexpected)
+    # What is missing is the new branch, at its zero start, and the new layers, which start as the
+    # identity (each appended after the trained ones).
+    new_layers = tuple(f"decoder.layers.{i}." for i in range(old.n_layers, grown.config.n_layers))
+    assert not unexpected and all(k.startswith(("decoder.value_projection.", *new_layers)) for k in missing), (
+        missing,
+        unexpected,
+    )
+    for layer in grown.decoder.layers[old.n_layers :]:
+        layer.start_as_identity()
     return grown
 
 
@@ -882,6 +898,8 @@ class RealSlots:
             for f in tokenizer.fields[name]:
                 command[f.slot] = c
         self.resolution, self.size, self.command = res.to(device), size.to(device), command.to(device)
+        self.first = torch.where(shared, table[:, 2], 0.0).float().to(device)
+        self.slot_names = list(tokenizer.slot_names)  # ``make_window.width``
 
     def select(self, slots: torch.Tensor) -> torch.Tensor:
         """The positions (a bool mask) whose slot is real-valued."""
@@ -900,10 +918,40 @@ class RealSlots:
         d = (k - (target - self.offset)[:, None]).abs().float() * self.resolution[slots][:, None]
         return (p * d).sum(-1)
 
+    def value(self, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """[N] the numbers that N real-valued target tokens stand for, in each field's unit."""
+        return self.first[slots] + (target - self.offset).float() * self.resolution[slots]
+
     def argmax_error(self, logits: torch.Tensor, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """[N] |argmax - v*| in each field's unit (teacher-forced)."""
         k = self.value_logits(logits, slots).argmax(-1)
         return (k - (target - self.offset)).abs().float() * self.resolution[slots]
+
+
+def _errors_by_field(
+    errors: torch.Tensor, slots: torch.Tensor, values: torch.Tensor, real: RealSlots
+) -> dict[str, dict[str, float | int]]:
+    """Per field (``make_window.width``): the teacher-forced error's median and share within 10 cm,
+    and ``constant``, the median error of writing the median of the field's true values instead.
+
+    >>> tok = load_language().tokenizer("native")
+    >>> real = RealSlots(tok)
+    >>> slot = next(f.slot for f in tok.fields["make_door"] if f.key == "width")
+    >>> e = _errors_by_field(torch.tensor([0.0, 0.1, 0.5]), torch.full((3,), slot), torch.tensor([0.8, 1.0, 1.6]), real)
+    >>> e["make_door.width"]
+    {'median': 0.1, 'within_10cm': 0.666667, 'constant': 0.2, 'values': 3}
+    """
+    out: dict[str, dict[str, float | int]] = {}
+    for slot in sorted(set(slots.tolist())):
+        sel = slots == slot
+        e, v = errors[sel], values[sel]
+        out[real.slot_names[slot]] = {
+            "median": round(float(e.median()), 6),
+            "within_10cm": round(float((e <= 0.1).float().mean()), 6),
+            "constant": round(float((v - v.median()).abs().median()), 6),
+            "values": int(sel.sum()),
+        }
+    return out
 
 
 def _loss_sum(

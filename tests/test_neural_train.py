@@ -185,10 +185,20 @@ def test_validation_breaks_the_value_error_down_by_command(rooms, tmp_path):
     mean = sum(c["mean"] * c["values"] for c in by.values()) / total
     assert mean == pytest.approx(v["val_value_error"]["mean"], rel=1e-5)
     assert all(0.0 <= c["within_10cm"] <= 1.0 and c["values"] > 0 for c in by.values())
+    # Per field too: the fields of a command count its values, and each names its constant's error.
+    fields = v["val_value_error_by_field"]
+    assert {k.split(".")[0] for k in fields} == set(by)
+    for cmd, c in by.items():
+        assert sum(f["values"] for k, f in fields.items() if k.startswith(cmd + ".")) == c["values"]
+    assert {"make_wall.a_x", "make_door.width"} <= set(fields)
+    assert all(f["constant"] >= 0 and 0 <= f["within_10cm"] <= 1 for f in fields.values())
     info = CliRunner().invoke(cli, ["model", "info", str(tmp_path / "v" / "model.safetensors")])
     assert info.exit_code == 0, info.output
     door = next(x for x in info.output.splitlines() if x.strip().startswith("make_door"))
     assert f"mean error {by['make_door']['mean']:.3f}" in door
+    width = fields["make_door.width"]
+    assert f"width        {width['within_10cm']:6.1%} within 10 cm" in info.output
+    assert f"(writing the median: {width['constant']:.3f})" in info.output
 
 
 def _plain_run(rooms: Path, tmp_path: Path) -> Path:
@@ -295,6 +305,33 @@ def test_a_fine_tune_can_switch_on_value_features_and_nothing_else(rooms, tmp_pa
     # Loaded into a language with a new command, the table is rebuilt from that language.
     stairs = load_checkpoint(out / "model.safetensors", load_language([str(STAIRS)]))
     assert stairs.model.decoder.value_block.shape == (stairs.language.tokenizer("native").n_slots,)
+
+
+def test_a_fine_tune_can_add_decoder_layers_that_start_as_the_identity(rooms, tmp_path):
+    from sslang.neural.model import VoxelBatch
+    from sslang.neural.train import _grown
+
+    train(_recipe(rooms, tmp_path / "base", steps=4), progress=False)
+    base = load_checkpoint(tmp_path / "base" / "model.safetensors")
+    tok = base.language.tokenizer("native")
+    grown = _grown(base.model, recipe_from("tiny", {"model_overrides": {"n_layers": 4}}), tok).eval()
+    assert len(grown.decoder.layers) == 4 and grown.config.n_layers == 4
+    # The trained layers are copied, and the new ones come after them, adding nothing yet.
+    assert torch.equal(grown.decoder.layers[1].mlp[0].weight, base.model.decoder.layers[1].mlp[0].weight)
+    assert grown.decoder.layers[3].cross_attn.out.weight.abs().sum() == 0
+    assert grown.decoder.layers[3].cross_attn.kv.weight.abs().sum() > 0  # the rest starts random
+    vox = VoxelBatch(torch.tensor([[0, 0, 0, 0], [0, 5, 2, 1]]), torch.rand(2, 3), 1)
+    toks, slots = torch.randint(0, tok.vocab_size, (1, 30)), torch.randint(0, tok.n_slots, (1, 30))
+    with torch.no_grad():
+        assert torch.equal(grown(vox, toks, slots), base.model(vox, toks, slots))
+    with pytest.raises(SslangError, match=r"its model has n_layers = 2; a fine-tune cannot make it 1 .*n_layers"):
+        _grown(base.model, recipe_from("tiny", {"model_overrides": {"n_layers": 1}}), tok)  # layers are not dropped
+    out = tmp_path / "ft"
+    init = str(tmp_path / "base" / "model.safetensors")
+    train(_recipe(rooms, out, steps=3, init=init, model_overrides={"n_layers": 3}), progress=False)
+    ft = load_checkpoint(out / "model.safetensors")
+    assert ft.model.config.n_layers == 3 and read_metadata(out / "model.safetensors")["config"]["n_layers"] == 3
+    assert ft.model.decoder.layers[2].cross_attn.out.weight.abs().sum() > 0  # the new layer trained
 
 
 def test_ddp_two_processes_match_one(rooms, tmp_path):

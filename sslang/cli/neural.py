@@ -126,8 +126,16 @@ def info_command(checkpoint: str, as_json: bool) -> None:
         for cls, f in (val.get("f1") or {}).items():
             figures = [f"F1@{k} {f[k]:.3f}" for k in ("5cm", "10cm", "20cm") if k in f]
             lines.append(f"  {cls:<10} " + ", ".join(figures) + (f", average F1 {f['avg']:.3f}" if "avg" in f else ""))
+        fields = val.get("val_value_error_by_field") or {}
         for cmd, e in (val.get("val_value_error_by_command") or {}).items():
             lines.append(
                 f"  {cmd:<12} teacher-forced values: mean error {e['mean']:.3f}, {e['within_10cm']:.1%} within 10 cm"
             )
+            # Each field beside the error of a constant (its median): equal means not learned.
+            for name, f in fields.items():
+                if name.startswith(cmd + "."):
+                    lines.append(
+                        f"    {name[len(cmd) + 1 :]:<12} {f['within_10cm']:6.1%} within 10 cm, median error "
+                        f"{f['median']:.3f} (writing the median: {f['constant']:.3f})"
+                    )
     click.echo("\n".join(lines))
