@@ -38,10 +38,58 @@ from .encoder import fourier_features
 if TYPE_CHECKING:
     from sslang.tokenizer import Tokenizer
 
-__all__ = ["Decoder", "DecoderLayer", "KVCache", "RowCache", "attention_mask", "value_table"]
+__all__ = [
+    "POSITION_MOMENTS",
+    "Decoder",
+    "DecoderLayer",
+    "KVCache",
+    "RowCache",
+    "attention_mask",
+    "moment_features",
+    "value_table",
+]
 
 #: Blocks of the value features: a coordinate on x, y or z, and any other real number (a size).
 _VALUE_BLOCKS = 4
+
+#: With ``position_moments``, each memory token ends in the moments of its position (metres):
+#: ``[x, y, z, x², y², z², xy]`` (``VoxelEncoder(positions=True)``).
+POSITION_MOMENTS = 7
+#: What a head reads of them: the attended tokens' centroid, spread along x, y, z and in plan, and
+#: their x-y correlation.
+_MOMENT_FEATURES = 8
+
+
+def moment_features(m: torch.Tensor) -> torch.Tensor:
+    """[..., 7] attention-weighted position moments → [..., 8]: the centroid (÷ 10 m), the spread
+    along x, y, z and in plan (m), and the x-y correlation. A window's frame tokens spread over its
+    width and height: a head that attends to them reads its extents here, which a weighted mean of
+    absolute position features does not give.
+
+    >>> p = torch.tensor([[1.0, 2.0, 0.0], [3.0, 2.0, 2.0]])    # two tokens, equal weights
+    >>> m = torch.cat([p, p * p, p[:, :1] * p[:, 1:2]], -1).mean(0)
+    >>> [round(v, 2) for v in moment_features(m).tolist()]
+    [0.2, 0.2, 0.1, 1.0, 0.01, 1.0, 1.0, 0.0]
+    """
+    mx, my, mz, xx, yy, zz, xy = m.unbind(-1)
+    sxx, syy, szz, sxy = xx - mx * mx, yy - my * my, zz - mz * mz, xy - mx * my
+
+    def spread(v: torch.Tensor) -> torch.Tensor:
+        return (v.clamp(min=0) + 1e-4).sqrt()  # a 1 cm floor bounds the gradient of a sharp head
+
+    return torch.stack(
+        [
+            mx / 10,
+            my / 10,
+            mz / 10,
+            spread(sxx),
+            spread(syy),
+            spread(szz),
+            spread(sxx + syy),
+            sxy / (spread(sxx) * spread(syy)),
+        ],
+        -1,
+    )
 
 
 def value_table(tokenizer: Tokenizer) -> torch.Tensor:
@@ -82,12 +130,13 @@ def _layer_norm(n: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
 
 
 class _Attention(nn.Module):
-    def __init__(self, d_model: int, n_heads: int, cross: bool):
+    def __init__(self, d_model: int, n_heads: int, cross: bool, moments: bool = False):
         super().__init__()
         if d_model % n_heads:
             raise ValueError(f"d_model {d_model} is not a multiple of n_heads {n_heads}")
         self.n_heads = n_heads
         self.cross = cross
+        self.d_model = d_model
         # No biases on q, k, v: a key bias gets no gradient at all (softmax ignores it), only noise
         # that Adam would turn into full-size steps.
         if cross:
@@ -96,6 +145,13 @@ class _Attention(nn.Module):
         else:
             self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
         self.out = nn.Linear(d_model, d_model)
+        # Cross-attention that also reads the attended tokens' position moments (moment_features),
+        # through a map that starts at zero: a trained decoder given it starts as it was.
+        self.readout: nn.Linear | None = None
+        if moments:
+            self.readout = nn.Linear(n_heads * _MOMENT_FEATURES, d_model)
+            nn.init.zeros_(self.readout.weight)
+            nn.init.zeros_(self.readout.bias)
 
     def _heads(self, x: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
         """[B, T, n·d] (n projections side by side) → n views [B, H, T, e]."""
@@ -108,8 +164,13 @@ class _Attention(nn.Module):
 
     def memory_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # Contiguous, once per scene: attention over strided views took twice as long each step.
-        k, v = self._heads(_linear(self.kv, memory), 2)
-        return k.contiguous(), v.contiguous()
+        if self.readout is None:
+            k, v = self._heads(_linear(self.kv, memory), 2)
+            return k.contiguous(), v.contiguous()
+        # The moments ride after each head's values, so one attention weighs both.
+        k, v = self._heads(_linear(self.kv, memory[..., : self.d_model]), 2)
+        m = memory[..., self.d_model :][:, None].expand(-1, self.n_heads, -1, -1)
+        return k.contiguous(), torch.cat([v, m], -1)
 
     def self_attend(self, x: torch.Tensor, cache: KVCache | RowCache | None = None, layer: int = 0) -> torch.Tensor:
         q, k, v = self._heads(_linear(self.qkv, x), 3)
@@ -134,18 +195,24 @@ class _Attention(nn.Module):
     ) -> torch.Tensor:
         """``mask``: [B, 1, 1, M] (True: a real memory token), or None when none is padding."""
         [q] = self._heads(_linear(self.q, x), 1)
-        return self._merge(F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask))
+        y = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
+        if self.readout is None:
+            return self._merge(y)
+        e = q.shape[-1]
+        b, h, t, _ = y.shape
+        f = moment_features(y[..., e:]).transpose(1, 2).reshape(b, t, h * _MOMENT_FEATURES)
+        return self._merge(y[..., :e]) + _linear(self.readout, f)
 
 
 class DecoderLayer(nn.Module):
     """Pre-norm: x + SelfAttn(LN x), + CrossAttn(LN x, memory), + MLP(LN x)."""
 
-    def __init__(self, d_model: int, n_heads: int, d_ff: int, dropout: float = 0.0):
+    def __init__(self, d_model: int, n_heads: int, d_ff: int, dropout: float = 0.0, moments: bool = False):
         super().__init__()
         self.norm1 = nn.LayerNorm(d_model)
         self.self_attn = _Attention(d_model, n_heads, cross=False)
         self.norm2 = nn.LayerNorm(d_model)
-        self.cross_attn = _Attention(d_model, n_heads, cross=True)
+        self.cross_attn = _Attention(d_model, n_heads, cross=True, moments=moments)
         self.norm3 = nn.LayerNorm(d_model)
         self.mlp = nn.Sequential(nn.Linear(d_model, d_ff), nn.GELU(), nn.Linear(d_ff, d_model))
         self.dropout = nn.Dropout(dropout)
@@ -155,7 +222,9 @@ class DecoderLayer(nn.Module):
         """Zero the output projections of the three branches, so that the layer passes its input
         through unchanged: a layer added to a trained decoder leaves its logits as they were, and
         learns from there (the gradient reaches these projections first, the rest after them)."""
-        for m in (self.self_attn.out, self.cross_attn.out, self.mlp[2]):
+        for m in (self.self_attn.out, self.cross_attn.out, self.mlp[2], self.cross_attn.readout):
+            if m is None:
+                continue
             m.weight.zero_()
             m.bias.zero_()
 
@@ -290,10 +359,21 @@ class RowCache:
     [0, 1]
     """
 
-    def __init__(self, n_layers: int, rows: int, heads: int, head_dim: int, device: torch.device, dtype: torch.dtype):
+    def __init__(
+        self,
+        n_layers: int,
+        rows: int,
+        heads: int,
+        head_dim: int,
+        device: torch.device,
+        dtype: torch.dtype,
+        memory_value_dim: int | None = None,
+    ):
         z = torch.zeros((rows, heads, 0, head_dim), device=device, dtype=dtype)
         self.memory_k = [z] * n_layers
-        self.memory_v = [z] * n_layers
+        # The memory's values may be wider than the keys (the position moments ride after them).
+        zv = z.new_zeros((rows, heads, 0, memory_value_dim or head_dim))
+        self.memory_v = [zv] * n_layers
         self.memory_mask = torch.zeros((rows, 0), dtype=torch.bool, device=device)
         self.k = [z] * n_layers
         self.v = [z] * n_layers
@@ -379,14 +459,17 @@ class Decoder(nn.Module):
         values: torch.Tensor | None = None,
         fourier_bands: int = 10,
         extent_m: float = 25.6,
+        position_moments: bool = False,
     ):
         super().__init__()
         self.max_length = max_length
+        #: the memory's last POSITION_MOMENTS channels are its tokens' position moments
+        self.position_moments = position_moments
         self.token_embedding = nn.Embedding(vocab_size, d_model)
         self.position_embedding = nn.Embedding(max_length, d_model)
         self.slot_embedding = nn.Embedding(n_slots, d_model)
         self.layers = nn.ModuleList(
-            DecoderLayer(d_model, n_heads, d_ff or 4 * d_model, dropout) for _ in range(n_layers)
+            DecoderLayer(d_model, n_heads, d_ff or 4 * d_model, dropout, position_moments) for _ in range(n_layers)
         )
         self.norm = nn.LayerNorm(d_model)
         self.head = nn.Sequential(
@@ -479,7 +562,9 @@ class Decoder(nn.Module):
         """An empty :class:`RowCache` of ``rows`` rows (continuous batching); start each with :meth:`admit`."""
         w = self.token_embedding.weight
         att = self.layers[0].self_attn
-        return RowCache(len(self.layers), rows, att.n_heads, w.shape[1] // att.n_heads, w.device, w.dtype)
+        e = w.shape[1] // att.n_heads
+        extra = POSITION_MOMENTS if self.position_moments else 0
+        return RowCache(len(self.layers), rows, att.n_heads, e, w.device, w.dtype, memory_value_dim=e + extra)
 
     def admit(self, cache: RowCache, row: int, memory: torch.Tensor) -> None:
         """Start a new sequence in ``row`` of ``cache``, attending to ``memory`` [M, d] (one scene's

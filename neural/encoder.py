@@ -76,9 +76,11 @@ class VoxelEncoder(nn.Module):
         fourier_bands: int = 10,
         extent_m: float = 25.6,
         voxel_size: float = 0.05,
+        positions: bool = False,
     ):
         super().__init__()
         self.channels = tuple(channels)
+        self.positions = positions
         self.extent_m = extent_m
         self.voxel_size = voxel_size
         self.fourier_bands = fourier_bands
@@ -119,12 +121,17 @@ class VoxelEncoder(nn.Module):
         self, coords: torch.Tensor, features: torch.Tensor, batch_size: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """[N, 4] (scene, x, y, z) voxel coordinates and [N, in] features →
-        (tokens [B, M, d], mask [B, M]: True where a token is real)."""
+        (tokens [B, M, d], mask [B, M]: True where a token is real). With ``positions``, each token
+        also carries the moments of its cell's centre (metres), ``[x, y, z, x², y², z², xy]``
+        after its ``d`` features ([B, M, d + 7]), for the decoder's moment readout
+        (``decoder.POSITION_MOMENTS``)."""
         x = self.sparse_forward(SparseTensor.from_coords(coords, features, batch_size))
         f = self.bottleneck2(torch.relu(self.bottleneck_norm(self.bottleneck1(x.features))))
         c = x.coords.coords
-        centre = (c[:, 1:].to(f.dtype) + 0.5) * (x.coords.stride * self.voxel_size) / self.extent_m
-        f = self.project(torch.cat([f, fourier_features(centre, self.fourier_bands)], dim=-1))
+        metres = (c[:, 1:].to(f.dtype) + 0.5) * (x.coords.stride * self.voxel_size)
+        f = self.project(torch.cat([f, fourier_features(metres / self.extent_m, self.fourier_bands)], dim=-1))
+        if self.positions:
+            f = torch.cat([f, metres, metres * metres, metres[:, :1] * metres[:, 1:2]], dim=-1)
         # Pad per scene (voxels are sorted by scene).
         b = c[:, 0]
         counts = torch.bincount(b, minlength=batch_size)

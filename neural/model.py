@@ -73,6 +73,9 @@ class ModelConfig:
     #: add the Fourier features of each value token's number to the decoder's input (the tokenizer's
     #: value table; see ``decoder.value_table``), through a projection that starts at zero
     value_features: bool = False
+    #: each cross-attention head also reads the centroid and spread of the encoder tokens it attends
+    #: to (``decoder.moment_features``: an opening's extents), through a map that starts at zero
+    position_moments: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % self.n_heads:
@@ -172,6 +175,7 @@ class SceneScriptModel(nn.Module):
             groups=c.groups,
             fourier_bands=c.fourier_bands,
             extent_m=c.extent_m,
+            positions=c.position_moments,
         )
         self.decoder = Decoder(
             vocab_size,
@@ -185,6 +189,7 @@ class SceneScriptModel(nn.Module):
             values=values if c.value_features else None,
             fourier_bands=c.fourier_bands,
             extent_m=c.extent_m,
+            position_moments=c.position_moments,
         )
 
     def parameter_counts(self) -> dict[str, int]:

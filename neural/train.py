@@ -80,7 +80,8 @@ class Recipe:
         default="",
         metadata={
             "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
-            "recipe's [model] may only switch on value_features, add decoder layers (n_layers) or change dropout."
+            "recipe's [model] may only switch on value_features or position_moments, add decoder layers "
+            "(n_layers) or change dropout."
         },
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
@@ -607,10 +608,13 @@ def _truncate_metrics(path: Path, step: int) -> None:
 #: model is unchanged at step 0.
 _GROWABLE: dict[str, Any] = {
     "value_features": lambda old, new: new is True,
+    "position_moments": lambda old, new: new is True,
     "n_layers": lambda old, new: isinstance(new, int) and not isinstance(new, bool) and new > old,
     "dropout": lambda old, new: True,
 }
-_GROWABLE_TEXT = "it may switch on value_features, add decoder layers (a larger n_layers) and change dropout"
+_GROWABLE_TEXT = (
+    "it may switch on value_features and position_moments, add decoder layers (a larger n_layers) and change dropout"
+)
 
 
 def _refused_override(init: str, old: Mapping[str, Any], overrides: Mapping[str, Any]) -> str | None:
@@ -640,7 +644,8 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     # What is missing is the new branch, at its zero start, and the new layers, which start as the
     # identity (each appended after the trained ones).
     new_layers = tuple(f"decoder.layers.{i}." for i in range(old.n_layers, grown.config.n_layers))
-    assert not unexpected and all(k.startswith(("decoder.value_projection.", *new_layers)) for k in missing), (
+    grown_branch = lambda k: k.startswith(("decoder.value_projection.", *new_layers)) or ".cross_attn.readout." in k  # noqa: E731
+    assert not unexpected and all(grown_branch(k) for k in missing), (
         missing,
         unexpected,
     )

@@ -192,6 +192,55 @@ def test_value_features_start_at_zero_and_keep_the_cache_exact_once_trained():
     assert torch.allclose(steps, full, atol=1e-5) and torch.allclose(per_row, full, atol=1e-5)
 
 
+def _moment_memory(b: int, m: int, d: int) -> torch.Tensor:
+    p = torch.rand(b, m, 3) * torch.tensor([6.0, 4.0, 3.0])
+    return torch.cat([torch.randn(b, m, d), p, p * p, p[..., :1] * p[..., 1:2]], -1)
+
+
+def test_moment_features_are_the_weighted_centroid_spread_and_correlation():
+    from sslang.neural.decoder import moment_features
+
+    torch.manual_seed(3)
+    p, w = torch.rand(50, 3) * 4, torch.softmax(torch.randn(50), 0)  # an attention's weights
+    m = (w[:, None] * torch.cat([p, p * p, p[:, :1] * p[:, 1:2]], 1)).sum(0)
+    mean = (w[:, None] * p).sum(0)
+    var = (w[:, None] * (p - mean) ** 2).sum(0)
+    cov = (w * (p[:, 0] - mean[0]) * (p[:, 1] - mean[1])).sum()
+    got = moment_features(m)
+    assert torch.allclose(got[:3], mean / 10, atol=1e-5)
+    assert torch.allclose(got[3:6], var.sqrt(), atol=1e-3) and torch.allclose(got[6], var[:2].sum().sqrt(), atol=1e-3)
+    assert torch.allclose(got[7], cov / var[:2].sqrt().prod(), atol=1e-3)
+
+
+def test_position_moments_start_at_zero_and_keep_the_cache_exact_once_trained():
+    torch.manual_seed(5)
+    dec = Decoder(40, 6, 32, 2, 4, 64, position_moments=True).eval()
+    plain = Decoder(40, 6, 32, 2, 4, 64).eval()
+    missing, unexpected = dec.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == [
+        f"layers.{i}.cross_attn.readout.{w}" for i in (0, 1) for w in ("bias", "weight")
+    ]
+    mem, mask = _moment_memory(2, 9, 32), torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 6:] = False  # padding: its moments must not count
+    tok_ids, slots = torch.randint(0, 40, (2, 12)), torch.randint(0, 6, (2, 12))
+    with torch.no_grad():
+        assert torch.allclose(dec(tok_ids, slots, mem, mask), plain(tok_ids, slots, mem[..., :32], mask), atol=1e-6)
+        for layer in dec.layers:
+            torch.nn.init.normal_(layer.cross_attn.readout.weight)  # as after training
+        full = dec(tok_ids, slots, mem, mask)
+        assert not torch.allclose(full, plain(tok_ids, slots, mem[..., :32], mask), atol=1e-3)
+        moved = mem.clone()
+        moved[1, 6:, 32:] += 100.0  # the padded tokens' positions change nothing
+        assert torch.allclose(dec(tok_ids, slots, moved, mask), full, atol=1e-5)
+        cache = dec.new_cache(mem, mask)
+        steps = torch.cat([dec.step(tok_ids[:, i : i + 1], slots[:, i : i + 1], cache) for i in range(12)], 1)
+        rows = dec.new_row_cache(2)
+        for r in range(2):
+            dec.admit(rows, r, mem[r][mask[r]])
+        per_row = torch.stack([dec.step_rows(tok_ids[:, i], slots[:, i], rows) for i in range(12)], 1)
+    assert torch.allclose(steps, full, atol=1e-5) and torch.allclose(per_row, full, atol=1e-5)
+
+
 def test_layers_called_as_functions_keep_dropout_in_training_and_contiguous_memory():
     # The decoder calls its linear layers and norms as functions (a decode step is mostly call
     # overhead at the shipped size): dropout must still act in training and only there, and the

@@ -161,6 +161,22 @@ def test_encoder_pads_scenes_and_masks():
     assert torch.allclose(alone[0][m1[0]], again[0][: int(m1.sum())], atol=1e-5)
 
 
+def test_with_positions_each_token_ends_in_its_cells_position_moments():
+    torch.manual_seed(4)
+    kw = dict(stem_kernel=3, blocks=1, groups=4, fourier_bands=4)
+    plain = VoxelEncoder((8, 16), 32, **kw)
+    enc = VoxelEncoder((8, 16), 32, positions=True, **kw)
+    enc.load_state_dict(plain.state_dict())
+    coords, feats = _grid(4), torch.randn(64, 3)
+    tokens, _ = enc(coords, feats, batch_size=1)
+    assert tokens.shape == (1, 8, 32 + 7)
+    assert torch.equal(tokens[..., :32], plain(coords, feats, batch_size=1)[0])  # the features as before
+    # One halving of 5 cm voxels: cells of 10 cm, centred at 0.05 and 0.15 m on each axis.
+    p, moments = tokens[0, :, 32:35], tokens[0, :, 35:]
+    assert sorted({round(v, 4) for v in p.flatten().tolist()}) == [0.05, 0.15]
+    assert torch.allclose(moments, torch.cat([p * p, p[:, :1] * p[:, 1:2]], 1))
+
+
 def test_group_norm_gradcheck_float64():
     torch.manual_seed(6)
     norm = SparseGroupNorm(2, 4).double()

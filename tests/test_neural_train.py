@@ -307,6 +307,36 @@ def test_a_fine_tune_can_switch_on_value_features_and_nothing_else(rooms, tmp_pa
     assert stairs.model.decoder.value_block.shape == (stairs.language.tokenizer("native").n_slots,)
 
 
+def test_a_fine_tune_can_switch_on_position_moments(rooms, tmp_path):
+    train(_recipe(rooms, tmp_path / "base", steps=4), progress=False)
+    base = str(tmp_path / "base" / "model.safetensors")
+    out = tmp_path / "ft"
+    train(_recipe(rooms, out, steps=3, init=base, model_overrides={"position_moments": True}), progress=False)
+    ft = load_checkpoint(out / "model.safetensors")
+    assert ft.model.config.position_moments and ft.model.encoder.positions
+    assert all(layer.cross_attn.readout.weight.abs().sum() > 0 for layer in ft.model.decoder.layers)  # it trained
+    # It validates and decodes: the moments ride in the memory, through the cache and compaction.
+    import json
+
+    val = tmp_path / "val"
+    overrides = {"position_moments": True}
+    train(
+        _recipe(
+            rooms,
+            val,
+            steps=2,
+            init=base,
+            model_overrides=overrides,
+            val=[str(rooms / "data")],
+            val_every=2,
+            val_scenes=2,
+        ),
+        progress=False,
+    )
+    row = [json.loads(line) for line in (val / "metrics.jsonl").read_text().splitlines() if "val_loss" in line][-1]
+    assert row["decoded"] == 2 and "make_wall.a_x" in row["val_value_error_by_field"]
+
+
 def test_a_fine_tune_can_add_decoder_layers_that_start_as_the_identity(rooms, tmp_path):
     from sslang.neural.model import VoxelBatch
     from sslang.neural.train import _grown

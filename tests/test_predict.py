@@ -269,7 +269,7 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
     shipped = importlib.resources.files("sslang.neural") / "shipped"
     stages = {
         name: recipe_from(str(shipped / f"{name}.toml"))
-        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "ase8", "ase9", "small")
+        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "ase8", "ase9", "ase10", "small")
     }
     meta = read_metadata(path)
     last = stages["small"]
