@@ -603,17 +603,21 @@ def _truncate_metrics(path: Path, step: int) -> None:
 # -- the loop ----------------------------------------------------------------------------------
 
 
-#: Model config keys a fine-tune (``--init``) may change, and which new values it may take: they add
-#: no weights, or add a branch or layers that start at zero (``DecoderLayer.start_as_identity``), so the checkpoint's
-#: model is unchanged at step 0.
-_GROWABLE: dict[str, Any] = {
-    "value_features": lambda old, new: new is True,
-    "position_moments": lambda old, new: new is True,
-    "n_layers": lambda old, new: isinstance(new, int) and not isinstance(new, bool) and new > old,
-    "dropout": lambda old, new: True,
+#: Model config keys a fine-tune (``--init``) may change: per key, which new values it may take
+#: (``allowed(old, new)``) and how the refusal says so. They add no weights, or add a branch or layers
+#: that start at zero (``DecoderLayer.start_as_identity``), so the checkpoint's model is unchanged at
+#: step 0.
+_GROWABLE: dict[str, tuple[Any, str]] = {
+    "value_features": (lambda old, new: new is True, "switch on value_features"),
+    "position_moments": (lambda old, new: new is True, "switch on position_moments"),
+    "n_layers": (
+        lambda old, new: isinstance(new, int) and not isinstance(new, bool) and new > old,
+        "add decoder layers (a larger n_layers)",
+    ),
+    "dropout": (lambda old, new: True, "change dropout"),
 }
-_GROWABLE_TEXT = (
-    "it may switch on value_features and position_moments, add decoder layers (a larger n_layers) and change dropout"
+_GROWABLE_TEXT = "it may " + " or ".join(
+    [", ".join(what for _, what in list(_GROWABLE.values())[:-1]), list(_GROWABLE.values())[-1][1]]
 )
 
 
@@ -621,7 +625,7 @@ def _refused_override(init: str, old: Mapping[str, Any], overrides: Mapping[str,
     """Why a fine-tune from ``init`` (whose model config is ``old``) cannot take these ``[model]``
     keys, or None: only those of ``_GROWABLE`` may differ from the checkpoint's, as it allows."""
     for k, v in overrides.items():
-        if old.get(k) != v and (k not in _GROWABLE or not _GROWABLE[k](old.get(k), v)):
+        if old.get(k) != v and (k not in _GROWABLE or not _GROWABLE[k][0](old.get(k), v)):
             return (
                 f"--init {init}: its model has {k} = {old.get(k)!r}; a fine-tune cannot make it "
                 f"{v!r} ({_GROWABLE_TEXT}): drop {k} from the recipe's [model]"
@@ -644,11 +648,11 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     # What is missing is the new branch, at its zero start, and the new layers, which start as the
     # identity (each appended after the trained ones).
     new_layers = tuple(f"decoder.layers.{i}." for i in range(old.n_layers, grown.config.n_layers))
-    grown_branch = lambda k: k.startswith(("decoder.value_projection.", *new_layers)) or ".cross_attn.readout." in k  # noqa: E731
-    assert not unexpected and all(grown_branch(k) for k in missing), (
-        missing,
-        unexpected,
-    )
+
+    def grown_part(key: str) -> bool:
+        return key.startswith(("decoder.value_projection.", *new_layers)) or ".cross_attn.readout." in key
+
+    assert not unexpected and all(grown_part(k) for k in missing), (missing, unexpected)
     for layer in grown.decoder.layers[old.n_layers :]:
         layer.start_as_identity()
     return grown
