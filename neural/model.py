@@ -78,6 +78,13 @@ class ModelConfig:
     position_moments: bool = False
 
     def __post_init__(self) -> None:
+        # A recipe's [model] table is TOML: "yes" for a switch or 0.5 for a width would otherwise
+        # build a model silently (a non-empty string is true).
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            kind = {"bool": bool, "int": int, "float": (int, float)}.get(str(f.type))
+            if kind is not None and (not isinstance(v, kind) or (kind is not bool and isinstance(v, bool))):
+                raise ValueError(f"{f.name} must be {str(f.type).replace('bool', 'true or false')} (got {v!r})")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be a multiple of n_heads {self.n_heads}")
         if any(c % self.groups for c in self.enc_channels) or (2 * self.enc_channels[-1]) % self.groups:

@@ -97,6 +97,12 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         ('data = ["a", 3]\n', ":1:1: error: data must be a list of strings, got ['a', 3] (a list)"),
         ('steps = 5\n[model]\npreset = "huge"\n', ":3:1: error: unknown model preset 'huge'"),
         ("[model]\nd_model = 100\nn_heads = 3\n", ":1:1: error: model config: d_model 100 must be a multiple"),
+        (
+            '[model]\nposition_moments = "yes"\n',
+            ":1:1: error: model config: position_moments must be true or false (got 'yes')",
+        ),
+        ("[model]\nd_model = 64.0\n", ":1:1: error: model config: d_model must be int (got 64.0)"),
+        ("[model]\nn_layers = true\n", ":1:1: error: model config: n_layers must be int (got True)"),
         ("steps = [\n", ": error: not a valid recipe ("),
         ('precision = "fp16"\n', ":1:1: error: precision must be fp32 or bf16 (got 'fp16')"),
     ],
