@@ -135,6 +135,29 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         }
     )
 
+    if pred.refine:  # the refiner's share of ours: it reads the encoding again for every opening
+        from sslang.neural.refine import refine_scenes
+
+        pts, _ = load_cloud(Source(folders[0].name, folders[0], "folder"), reach)
+        [p] = pred.predict([pts], sampling=GREEDY, max_tokens=cap, batch_size=1)
+        v = pred.voxelize(pts)
+        encoded = model.encode(voxel_batch([v]), centres=True)
+        t0 = time.perf_counter()
+        reps = 20
+        for _ in range(reps):
+            refine_scenes(model.refiner, [p.scene], lang, *encoded, [v.origin])
+        tr = (time.perf_counter() - t0) / reps
+        rows.append(
+            {
+                "benchmark": "refiner, batch 1",
+                "metric": f"s a scene (its openings and objects read again; {tr / mo:.1%} of predict end to end)",
+                "value": tr,
+                "unit": "s",
+                "baseline": f"predict end to end: {mo:.3g} s",
+                "ratio": mo / tr,
+            }
+        )
+
     # Where the time goes: reading, voxelizing and encoding are the same in both loops, so the end-to-end
     # ratio can never exceed (common + release decode) / common, however fast the decode is.
     mc, mdo, mdr = (float(np.mean(x)) for x in (common, dec_ours, dec_rel))

@@ -43,6 +43,7 @@ from sslang.transform import command_transform
 from sslang.voxels import VOXEL_SIZE, voxelize
 
 from .model import VoxelBatch
+from .refine import RefineExamples, examples_from_scene
 
 if TYPE_CHECKING:
     from sslang.scene import Scene
@@ -145,7 +146,9 @@ class SceneDataset(torch.utils.data.Dataset):
     Items are dicts: ``coords`` [V, 3] int64, ``features`` [V, 3] float32, ``tokens`` and ``slots``
     [T] int64, ``origin`` (3,) float64 (world position of the shifted frame's zero), ``name``.
     Scenes that do not tokenize (a value out of range, too long for ``max_tokens``) are left out
-    and listed in :attr:`skipped` with the reason.
+    and listed in :attr:`skipped` with the reason. With ``refine``, items also hold ``refine``: the
+    refiner's examples of the scene (:func:`~neural.refine.examples_from_scene`, points drawn off by
+    a draw seeded like the augmentation's).
     """
 
     def __init__(
@@ -162,6 +165,7 @@ class SceneDataset(torch.utils.data.Dataset):
         order: str = "canonical",
         min_seen: float = 0.0,
         workers: int = 1,
+        refine: bool = False,
     ):
         if order not in ORDERS:
             raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {order!r})")
@@ -177,6 +181,7 @@ class SceneDataset(torch.utils.data.Dataset):
         self.entries: list[_Entry] = []
         self.skipped: list[tuple[str, str]] = []
         self.min_seen = min_seen
+        self.refine = refine
         #: scenes left out by ``min_seen``: (folder, share of walls, doors and windows the scan sees)
         self.unseen: list[tuple[str, float]] = []
         folders = [Path(f) for f in folders]
@@ -308,6 +313,7 @@ class SceneDataset(torch.utils.data.Dataset):
         with np.load(e.voxel_file) as z:
             coords, features = z["coords"], z["features"]
         tokens, slots, origin = e.tokens, e.slots, e.origin
+        scene = None
         aug = self.augmentation
         if aug is not None and (aug.yaw != "none" or aug.translate > 0):
             rng = np.random.default_rng([self.seed, self.epoch, index])
@@ -322,7 +328,7 @@ class SceneDataset(torch.utils.data.Dataset):
             scene = self._ordered(self.language.read_file(e.folder / LANGUAGE_FILE).transformed(yaw, shift))
             seq = self.tokenizer.tokenize(scene, origin=tuple(origin))
             tokens, slots = seq.tokens, seq.slots
-        return {
+        item = {
             "coords": torch.from_numpy(coords.astype(np.int64)),
             "features": torch.from_numpy(features.astype(np.float32)),
             "tokens": torch.from_numpy(tokens.astype(np.int64)),
@@ -330,6 +336,12 @@ class SceneDataset(torch.utils.data.Dataset):
             "origin": np.asarray(origin, dtype=np.float64),
             "name": str(e.folder),
         }
+        if self.refine:
+            if scene is None:
+                scene = self.language.read_file(e.folder / LANGUAGE_FILE)
+            rng = np.random.default_rng([self.seed, self.epoch, index, 11])
+            item["refine"] = examples_from_scene(scene, self.language, origin, rng)
+        return item
 
 
 #: The dataset a forked prewarm worker prepares scenes for.
@@ -361,6 +373,7 @@ class Batch:
     lengths: torch.Tensor
     origins: list[np.ndarray]
     names: list[str]
+    refine: RefineExamples | None = None  # the refiner's examples, when the dataset makes them
 
     def to(self, device: Any) -> Batch:
         return Batch(
@@ -370,6 +383,7 @@ class Batch:
             self.lengths.to(device),
             self.origins,
             self.names,
+            None if self.refine is None else self.refine.to(device),
         )
 
 
@@ -396,6 +410,7 @@ def collate(items: Sequence[dict[str, Any]], pad: int = 0, pad_slot: int = 0) ->
         lengths,
         [it["origin"] for it in items],
         [it["name"] for it in items],
+        RefineExamples.concat([it["refine"] for it in items]) if items and "refine" in items[0] else None,
     )
 
 

@@ -118,13 +118,14 @@ class VoxelEncoder(nn.Module):
         return x
 
     def forward(
-        self, coords: torch.Tensor, features: torch.Tensor, batch_size: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, coords: torch.Tensor, features: torch.Tensor, batch_size: int, *, centres: bool = False
+    ) -> tuple[torch.Tensor, ...]:
         """[N, 4] (scene, x, y, z) voxel coordinates and [N, in] features →
         (tokens [B, M, d], mask [B, M]: True where a token is real). With ``positions``, each token
         also carries the moments of its cell's centre (metres), ``[x, y, z, x², y², z², xy]``
         after its ``d`` features ([B, M, d + 7]), for the decoder's moment readout
-        (``decoder.POSITION_MOMENTS``)."""
+        (``decoder.POSITION_MOMENTS``). ``centres``: also return each token's cell centre [B, M, 3]
+        (metres; the refiner's neighbourhoods)."""
         x = self.sparse_forward(SparseTensor.from_coords(coords, features, batch_size))
         f = self.bottleneck2(torch.relu(self.bottleneck_norm(self.bottleneck1(x.features))))
         c = x.coords.coords
@@ -143,4 +144,8 @@ class VoxelEncoder(nn.Module):
         tokens[b, pos] = f
         mask[b, pos] = True
         mask[counts == 0, 0] = True  # an empty cloud: one zero token, so attention stays defined
+        if centres:
+            where = metres.new_zeros((batch_size, width, 3))
+            where[b, pos] = metres
+            return tokens, mask, where
         return tokens, mask

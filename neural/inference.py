@@ -48,6 +48,7 @@ from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 from .checkpoint import load_checkpoint
 from .model import DRAFT, SceneScriptModel, VoxelBatch
 from .quantize import quantize_int8
+from .refine import refine_scenes
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
 
@@ -56,9 +57,9 @@ __all__ = ["Prediction", "Predictor", "voxel_batch"]
 class Prediction:
     """One decoded scene in world coordinates, with its per-entity and per-token log-probabilities."""
 
-    scene: Scene
+    scene: Scene  # refined, when the model has a refiner (``Predictor.refine``)
     entity_logprobs: np.ndarray  # one per entity of ``scene``
-    tokens: np.ndarray
+    tokens: np.ndarray  # as decoded: the refiner rewrites values in ``scene``, not tokens
     token_logprobs: np.ndarray
     origin: np.ndarray  # the world point the model's frame starts at (the cloud's minimum corner)
     voxels: int
@@ -96,6 +97,7 @@ class Predictor:
         device: Any = None,
         *,
         int8: bool = False,
+        refine: bool = True,
     ):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         if int8 and self.device.type != "cpu":
@@ -109,17 +111,25 @@ class Predictor:
         self.profile = profile
         self.automaton = build_automaton(language, profile)
         self.info: dict[str, Any] = {}
+        #: decoded openings and objects are refined (:mod:`sslang.neural.refine`), when the model has a refiner
+        self.refine = refine and model.refiner is not None
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, *, language: Language | None = None, device: Any = None, int8: bool = False
+        cls,
+        path: str | Path,
+        *,
+        language: Language | None = None,
+        device: Any = None,
+        int8: bool = False,
+        refine: bool = True,
     ) -> Predictor:
         """Load ``path`` (see :func:`~sslang.neural.checkpoint.load_checkpoint`): into its own
         language by default, or into ``language`` (remapped by meaning). ``int8``: decode with int8
         weights in the decoder's linear layers (:func:`~sslang.neural.quantize.quantize_int8`),
-        faster for a large model on a CPU."""
+        faster for a large model on a CPU. ``refine``: use the model's refiner, when it has one."""
         ck = load_checkpoint(path, language)
-        p = cls(ck.model, ck.language, ck.profile, device, int8=int8)
+        p = cls(ck.model, ck.language, ck.profile, device, int8=int8, refine=refine)
         p.info = ck.info
         return p
 
@@ -189,7 +199,7 @@ class Predictor:
         for a in range(0, len(points_list), batch_size):
             voxels = [self.voxelize(p) for p in points_list[a : a + batch_size]]
             batch = voxel_batch(voxels).to(self.device)
-            encoded = self.model.encode(batch)
+            encoded = self.model.encode(batch, centres=self.refine)
             best: list[Prediction | None] = [None] * len(voxels)
             score = [-np.inf] * len(voxels)
             for k in range(samples):
@@ -202,16 +212,26 @@ class Predictor:
                     origins=[v.origin for v in voxels],
                     prefix=None if prefixes is None else prefixes[a : a + batch_size],
                     beam=beam,
-                    encoded=encoded,
+                    encoded=encoded[:2],
                     draft=draft,
                 )
+                scenes = dec.scenes
+                if self.refine:
+                    scenes = refine_scenes(
+                        self.model.refiner,
+                        scenes,
+                        self.language,
+                        *encoded,
+                        [v.origin for v in voxels],
+                        dec.prefix_entities,
+                    )
                 for i, v in enumerate(voxels):
                     lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
                     mean = float(lp.sum() / max(1, len(lp) - 1))
                     if best[i] is None or mean > score[i]:
                         score[i] = mean
                         best[i] = Prediction(
-                            dec.scenes[i],
+                            scenes[i],
                             dec.entity_logprobs[i],
                             dec.tokens[i],
                             dec.token_logprobs[i],
@@ -266,13 +286,18 @@ class Predictor:
         cap = self.model.config.max_length if max_tokens is None else max_tokens
         cap = min(int(cap), self.model.config.max_length, self.automaton.max_length)
         voxels: dict[int, Voxels] = {}  # of the scenes in flight only: a long stream holds no more
+        encodings: dict[int, tuple[torch.Tensor, ...]] = {}  # the same, for the refiner
 
         def stream() -> Iterator[StreamItem]:
             for k, item in enumerate(items):
                 points, prefix = _cloud_and_prefix(item)
                 v = voxels[k] = self.voxelize(points)
+                payload: Any = voxel_batch([v]).to(self.device)
+                if self.refine:  # encoded here, once, for the row and for the refiner
+                    encodings[k] = self.model.encode(payload, centres=True)
+                    payload = encodings[k][:2]
                 yield StreamItem(
-                    payload=voxel_batch([v]).to(self.device),
+                    payload=payload,
                     origin=tuple(float(x) for x in v.origin),
                     prefix=None if prefix is None else self.in_target_order(prefix),
                     seed=seed + k,
@@ -283,10 +308,15 @@ class Predictor:
             rows, self.automaton, stream(), batch_size, max_length=cap, sampling=sampling, device=self.device
         ):
             v = voxels.pop(k)
+            scene = dec.scenes[0]
+            if self.refine:
+                [scene] = refine_scenes(
+                    self.model.refiner, [scene], self.language, *encodings.pop(k), [v.origin], dec.prefix_entities
+                )
             yield (
                 k,
                 Prediction(
-                    dec.scenes[0],
+                    scene,
                     dec.entity_logprobs[0],
                     dec.tokens[0],
                     dec.token_logprobs[0],

@@ -35,6 +35,7 @@ from sslang.decoding import GREEDY, Decoded, Sampling, decode
 
 from .decoder import Decoder, KVCache, value_table
 from .encoder import VoxelEncoder
+from .refine import Refinable, RefineExamples, Refiner, refinables
 
 if TYPE_CHECKING:
     from sslang.language import Language
@@ -76,6 +77,11 @@ class ModelConfig:
     #: each cross-attention head also reads the centroid and spread of the encoder tokens it attends
     #: to (``decoder.moment_features``: an opening's extents), through a map that starts at zero
     position_moments: bool = False
+    #: width of the refiner (``neural.refine``): after decoding, each opening's and object's centre
+    #: and sizes are read again from the encoder tokens around it; 0: no refiner
+    refiner: int = 0
+    #: encoder tokens the refiner reads around each entity
+    refiner_neighbours: int = 48
 
     def __post_init__(self) -> None:
         # A recipe's [model] table is TOML: "yes" for a switch or 0.5 for a width would otherwise
@@ -85,6 +91,10 @@ class ModelConfig:
             kind = {"bool": bool, "int": int, "float": (int, float)}.get(str(f.type))
             if kind is not None and (not isinstance(v, kind) or (kind is not bool and isinstance(v, bool))):
                 raise ValueError(f"{f.name} must be {str(f.type).replace('bool', 'true or false')} (got {v!r})")
+        if self.refiner < 0 or self.refiner % 4:
+            raise ValueError(f"refiner must be 0 (none) or a positive multiple of 4, its heads (got {self.refiner})")
+        if self.refiner_neighbours < 1:
+            raise ValueError(f"refiner_neighbours must be at least 1 (got {self.refiner_neighbours})")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be a multiple of n_heads {self.n_heads}")
         if any(c % self.groups for c in self.enc_channels) or (2 * self.enc_channels[-1]) % self.groups:
@@ -163,9 +173,17 @@ class VoxelBatch:
 
 class SceneScriptModel(nn.Module):
     """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding.
-    ``values``: the tokenizer's value table, needed when ``config.value_features``."""
+    ``values``: the tokenizer's value table, needed when ``config.value_features``; ``refine``: the
+    language's refinable commands (:func:`~neural.refine.refinables`), needed when ``config.refiner``."""
 
-    def __init__(self, config: ModelConfig, vocab_size: int, n_slots: int, values: torch.Tensor | None = None):
+    def __init__(
+        self,
+        config: ModelConfig,
+        vocab_size: int,
+        n_slots: int,
+        values: torch.Tensor | None = None,
+        refine: Sequence[Refinable] = (),
+    ):
         super().__init__()
         if config.value_features and values is None:
             raise ValueError("value_features needs the tokenizer's value table (build_model passes it)")
@@ -198,21 +216,40 @@ class SceneScriptModel(nn.Module):
             extent_m=c.extent_m,
             position_moments=c.position_moments,
         )
+        self.refiner = Refiner(c.d_model, refine, c.refiner, c.refiner_neighbours) if c.refiner else None
 
     def parameter_counts(self) -> dict[str, int]:
-        """Parameters of the encoder, the decoder, and in all."""
-        enc = sum(p.numel() for p in self.encoder.parameters())
-        dec = sum(p.numel() for p in self.decoder.parameters())
-        return {"encoder": enc, "decoder": dec, "total": enc + dec}
+        """Parameters of the encoder, the decoder (and the refiner, when there is one), and in all."""
+        counts = {"encoder": sum(p.numel() for p in self.encoder.parameters())}
+        counts["decoder"] = sum(p.numel() for p in self.decoder.parameters())
+        if self.refiner is not None:
+            counts["refiner"] = sum(p.numel() for p in self.refiner.parameters())
+        counts["total"] = sum(counts.values())
+        return counts
 
-    def encode(self, voxels: VoxelBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Voxels → (memory [B, M, d], mask [B, M])."""
-        return self.encoder(voxels.coords, voxels.features, voxels.batch_size)
+    def encode(self, voxels: VoxelBatch, *, centres: bool = False) -> tuple[torch.Tensor, ...]:
+        """Voxels → (memory [B, M, d], mask [B, M]); with ``centres``, also each token's cell centre
+        [B, M, 3] (metres, the model's frame), which the refiner reads."""
+        return self.encoder(voxels.coords, voxels.features, voxels.batch_size, centres=centres)
 
-    def forward(self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        """[B, T] input tokens and slots → [B, T, V] next-token logits."""
-        memory, mask = self.encode(voxels)
-        return self.decoder(tokens, slots, memory, mask)
+    def forward(
+        self,
+        voxels: VoxelBatch,
+        tokens: torch.Tensor | None,
+        slots: torch.Tensor | None,
+        refine: RefineExamples | None = None,
+    ) -> Any:
+        """[B, T] input tokens and slots → [B, T, V] next-token logits. With ``refine`` (examples of
+        the scenes' entities), → (logits, the refiner's [E, 3 + S] output); ``tokens`` None skips the
+        decoder (logits None: training the refiner alone)."""
+        if refine is None:
+            memory, mask = self.encode(voxels)
+            return self.decoder(tokens, slots, memory, mask)
+        if self.refiner is None:
+            raise ValueError("this model has no refiner ([model] refiner = 0)")
+        memory, mask, centres = self.encode(voxels, centres=True)
+        logits = None if tokens is None else self.decoder(tokens, slots, memory, mask)
+        return logits, self.refiner(memory, mask, centres, refine)
 
     def loss(
         self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor, lengths: torch.Tensor
@@ -369,10 +406,14 @@ class RowDecoding:
         self.cache = model.decoder.new_row_cache(rows)
 
     @torch.no_grad()
-    def admit(self, row: int, voxels: VoxelBatch) -> None:
-        if voxels.batch_size != 1:
+    def admit(self, row: int, voxels: VoxelBatch | tuple[torch.Tensor, torch.Tensor]) -> None:
+        """Start ``row`` on one scene: its voxels, or its ``(memory, mask)`` already encoded."""
+        if isinstance(voxels, tuple):
+            memory, mask = voxels
+        elif voxels.batch_size != 1:
             raise ValueError(f"admit takes one scene's voxels, got a batch of {voxels.batch_size}")
-        memory, mask = self.model.encode(voxels)
+        else:
+            memory, mask = self.model.encode(voxels)
         self.model.decoder.admit(self.cache, row, memory[0][mask[0]])
 
     def keep(self, rows: torch.Tensor) -> None:
@@ -410,4 +451,6 @@ def build_model(config: ModelConfig | str, tokenizer: Tokenizer) -> SceneScriptM
         config = PRESETS[config]
     if config.max_length > tokenizer.max_length:
         config = dataclasses.replace(config, max_length=tokenizer.max_length)
-    return SceneScriptModel(config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer))
+    return SceneScriptModel(
+        config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer), refinables(tokenizer.language)
+    )

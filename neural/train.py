@@ -53,6 +53,7 @@ from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .decoder import value_table
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
+from .refine import RefineExamples, refinables, refine_errors, refine_scenes
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
 
@@ -80,8 +81,8 @@ class Recipe:
         default="",
         metadata={
             "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
-            "recipe's [model] may only switch on value_features or position_moments, add decoder layers "
-            "(n_layers) or change dropout."
+            "recipe's [model] may only switch on value_features or position_moments, add a refiner "
+            "(refiner), add decoder layers (n_layers) or change dropout."
         },
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
@@ -100,6 +101,20 @@ class Recipe:
         metadata={
             "help": "Weight of the expected distance E_p|v - v*| (in the field's unit, e.g. m) added to the "
             "cross-entropy of real-valued tokens: an ordinal signal toward the right value (0: off)."
+        },
+    )
+    refine_weight: float = field(
+        default=1.0,
+        metadata={
+            "help": "Weight of the refiner's loss (smooth L1 of its corrections and sizes, m) beside the "
+            "cross-entropy, when the model has a refiner ([model] refiner > 0)."
+        },
+    )
+    refiner_only: bool = field(
+        default=False,
+        metadata={
+            "help": "Train the refiner alone: the encoder and decoder stay as they are (frozen, the decoder "
+            "not run), so a shipped model gains a refiner in minutes."
         },
     )
     seed: int = field(default=0, metadata={"help": "Seed (initialisation, data order, augmentation)."})
@@ -243,7 +258,16 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     for name in ("steps", "batch_size"):
         check(getattr(r, name) >= 1, name, f"{name} must be >= 1")
     check(0 <= r.stop_at <= r.steps, "stop_at", f"stop_at must be between 0 and steps ({r.steps}); got {r.stop_at}")
-    for name in ("lr", "min_lr_ratio", "weight_decay", "clip", "distance_loss", "translate", "val_fraction"):
+    for name in (
+        "lr",
+        "min_lr_ratio",
+        "weight_decay",
+        "clip",
+        "distance_loss",
+        "refine_weight",
+        "translate",
+        "val_fraction",
+    ):
         v = getattr(r, name)
         check(v >= 0 and math.isfinite(v), name, f"{name} must be a finite number >= 0 (got {v})")
     check(r.val_fraction < 1, "val_fraction", f"val_fraction must be below 1 (got {r.val_fraction})")
@@ -459,10 +483,13 @@ def validate(
     real = RealSlots(tok, device)
     total, count = 0.0, 0
     errors, error_slots, error_values = [], [], []
+    refined: list[tuple[torch.Tensor, RefineExamples]] = []
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
-        logits, target, slots, valid = _next_tokens(model, b)
+        logits, target, slots, valid, r = _next_tokens(model, b)
+        if r is not None:
+            refined.append((r.cpu(), b.refine.to("cpu")))
         total += float(torch.nn.functional.cross_entropy(logits[valid].float(), target[valid], reduction="sum"))
         count += int(valid.sum())
         sel = valid & real.select(slots)
@@ -494,6 +521,10 @@ def validate(
         # And per field, beside the error of always writing the field's median: a field whose
         # error sits at that constant's has not been learned (an opening's width, say).
         out["val_value_error_by_field"] = _errors_by_field(e, torch.cat(error_slots), torch.cat(error_values), real)
+    if refined:
+        out["val_refine_error"] = refine_errors(
+            torch.cat([r for r, _ in refined]), RefineExamples.concat([x for _, x in refined]), refinables(language)
+        )
     k = min(recipe.val_scenes, len(dataset))
     if k:
         auto = build_automaton(language, dataset.profile)
@@ -502,8 +533,12 @@ def validate(
         for a in range(0, k, bs):
             items = [dataset[i] for i in range(a, min(k, a + bs))]
             b = collate(items, tok.pad, tok.pad_slot).to(device)
-            dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins)
-            for it, pred in zip(items, dec.scenes, strict=True):
+            encoded = model.encode(b.voxels, centres=model.refiner is not None)
+            dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins, encoded=encoded[:2])
+            scenes = dec.scenes
+            if model.refiner is not None:
+                scenes = refine_scenes(model.refiner, scenes, language, *encoded, b.origins)
+            for it, pred in zip(items, scenes, strict=True):
                 gt = tok.detokenize(it["tokens"].numpy(), it["origin"])
                 results.append(evaluate_scene(pred, gt, it["name"], pred_confidences=[None] * len(pred)))
         summary = evaluate(results).summary()["layout"]
@@ -525,7 +560,8 @@ def validate(
 
 def plot_curves(run: Path) -> Path | None:
     """``RUN/curves.png`` from ``metrics.jsonl``: training and validation cross-entropy, the
-    teacher-forced value error, and F1 at 10 cm."""
+    teacher-forced value error, and F1 at 10 cm; with a refiner, a fourth panel of its loss and of
+    its validation error per size, beside that of writing the size's median."""
     rows = _read_metrics(run / METRICS_FILE)
     if not rows:
         return None
@@ -534,9 +570,11 @@ def plot_curves(run: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(14, 4))
+    refined = [r for r in rows if "val_refine_error" in r or "refine_loss" in r]
+    fig, axes = plt.subplots(1, 4 if refined else 3, figsize=(19 if refined else 14, 4))
+    ax1, ax2, ax3 = axes[:3]
     # Cross-entropy on both sides ("ce"; runs before it was logged have only the objective).
-    tr = [(r["step"], r.get("ce", r["loss"])) for r in rows if "loss" in r]
+    tr = [(r["step"], r.get("ce", r["loss"])) for r in rows if "loss" in r and "refine_loss" not in r]
     va = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
     if tr:
         ax1.plot(*zip(*tr, strict=True), label="train")
@@ -545,7 +583,8 @@ def plot_curves(run: Path) -> Path | None:
     ax1.set_yscale("log")
     ax1.set_xlabel("step")
     ax1.set_ylabel("cross-entropy")
-    ax1.legend()
+    if ax1.get_lines():  # training the refiner alone reads no token: no cross-entropy to draw
+        ax1.legend()
     err = [(r["step"], r["val_value_error"]) for r in rows if "val_value_error" in r]
     if err:
         steps = [s for s, _ in err]
@@ -571,6 +610,21 @@ def plot_curves(run: Path) -> Path | None:
     ax3.set_xlabel("step")
     if ax3.get_lines():
         ax3.legend()
+    if refined:
+        ax4 = axes[3]
+        pts = [(r["step"], r["refine_loss"]) for r in rows if "refine_loss" in r]
+        if pts:
+            ax4.plot(*zip(*pts, strict=True), color="0.6", label="training loss")
+        val = [(r["step"], r["val_refine_error"]) for r in rows if "val_refine_error" in r]
+        sizes = sorted({k for _, v in val for k in v if not k.endswith((".along", ".across", ".up"))})
+        for k in sizes:
+            line = ax4.plot(*zip(*[(s, v[k]["median"]) for s, v in val if k in v], strict=True), "o-", label=k)[0]
+            ax4.axhline(val[-1][1][k]["constant"], ls=":", color=line.get_color())
+        ax4.set_yscale("log")
+        ax4.set_xlabel("step")
+        ax4.set_ylabel("refiner: median error (m); dotted: the median's")
+        if ax4.get_lines():
+            ax4.legend(fontsize=7)
     fig.tight_layout()
     path = run / CURVES_FILE
     tmp = run / f".{CURVES_FILE}.tmp{os.getpid()}.png"
@@ -614,6 +668,11 @@ _GROWABLE: dict[str, tuple[Any, str]] = {
         lambda old, new: isinstance(new, int) and not isinstance(new, bool) and new > old,
         "add decoder layers (a larger n_layers)",
     ),
+    "refiner": (
+        lambda old, new: old == 0 and isinstance(new, int) and not isinstance(new, bool) and new > 0,
+        "add a refiner (refiner > 0 where it was 0)",
+    ),
+    "refiner_neighbours": (lambda old, new: True, "change refiner_neighbours"),
     "dropout": (lambda old, new: True, "change dropout"),
 }
 _GROWABLE_TEXT = "it may " + " or ".join(
@@ -643,14 +702,16 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     changed = {k: v for k, v in recipe.model_overrides.items() if getattr(old, k) != v}
     if not changed:
         return model
-    grown = SceneScriptModel(dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok))
+    grown = SceneScriptModel(
+        dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok), refinables(tok.language)
+    )
     missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
     # What is missing is the new branch, at its zero start, and the new layers, which start as the
     # identity (each appended after the trained ones).
     new_layers = tuple(f"decoder.layers.{i}." for i in range(old.n_layers, grown.config.n_layers))
 
     def grown_part(key: str) -> bool:
-        return key.startswith(("decoder.value_projection.", *new_layers)) or ".cross_attn.readout." in key
+        return key.startswith(("decoder.value_projection.", "refiner.", *new_layers)) or ".cross_attn.readout." in key
 
     assert not unexpected and all(grown_part(k) for k in missing), (missing, unexpected)
     for layer in grown.decoder.layers[old.n_layers :]:
@@ -710,6 +771,12 @@ def train(
         aug = Augmentation(recipe.augment, recipe.translate)
     cache = recipe.cache_dir or None
     model, init_info = _build(recipe, language, d)
+    refine = model.refiner is not None
+    if recipe.refiner_only:
+        if not refine:
+            raise SslangError("refiner_only trains the refiner, and this model has none: set [model] refiner = 128")
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("refiner."))
     max_tokens = min(recipe.max_tokens or model.config.max_length, model.config.max_length)
     train_set = SceneDataset(
         train_folders,
@@ -723,6 +790,7 @@ def train(
         order=recipe.order,
         min_seen=recipe.min_seen,
         workers=recipe.workers,
+        refine=refine,
     )
     val_set = SceneDataset(
         val_folders,
@@ -732,6 +800,7 @@ def train(
         cache_dir=cache,
         order=recipe.order,
         workers=recipe.workers,
+        refine=refine,
     )
     if d.main:
         for name, why in train_set.skipped + val_set.skipped:
@@ -747,8 +816,9 @@ def train(
     if recipe.batch_size % d.world:
         raise SslangError(f"batch_size {recipe.batch_size} is not a multiple of the {d.world} processes")
 
-    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embedding" not in n]
-    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embedding" not in n)]
+    trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    decay = [p for n, p in trained if p.ndim >= 2 and "embedding" not in n]
+    no_decay = [p for n, p in trained if not (p.ndim >= 2 and "embedding" not in n)]
     params = decay + no_decay
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": recipe.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
@@ -818,7 +888,21 @@ def train(
         for g in opt.param_groups:
             g["lr"] = lr_at(recipe, step)
         with torch.autocast(d.device.type, dtype=torch.bfloat16, enabled=recipe.precision == "bf16"):
-            loss_sum, n_local, ce_sum = _loss_sum(net, batch, real, recipe.distance_loss)
+            # The refiner's term is its mean over every process's entities, scaled to the tokens (as
+            # the objective is summed over tokens and divided by their global count below).
+            refine_scale = 0.0
+            if batch.refine is not None and not recipe.refiner_only:
+                counts = torch.tensor([float((batch.lengths - 1).sum()), float(len(batch.refine))], device=d.device)
+                counts = _all_sum(counts, d)
+                refine_scale = float(counts[0] / counts[1].clamp(min=1.0))
+            loss_sum, n_local, ce_sum = _loss_sum(
+                net,
+                batch,
+                real,
+                recipe.distance_loss,
+                recipe.refine_weight * refine_scale,
+                only_refiner=recipe.refiner_only,
+            )
         n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
         (loss_sum * (d.world / n_global)).backward()
         if recipe.clip > 0:
@@ -836,15 +920,18 @@ def train(
         window["n"] += 1
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{mean_loss:.3f}", tok_s=f"{window['tokens'] / max(window['time'], 1e-9):.0f}")
+            rate = window["tokens"] / max(window["time"], 1e-9)
+            bar.set_postfix({"loss": f"{mean_loss:.3f}", ("ent_s" if recipe.refiner_only else "tok_s"): f"{rate:.0f}"})
         if d.main and (step % recipe.log_every == 0 or step == end):
             row = {
                 "step": step,
                 "epoch": epoch,
                 "loss": window["loss"] / window["n"],
-                "ce": window["ce"] / window["n"],
+                # Training the refiner alone, the objective is its loss per entity, and no token is read.
+                ("refine_loss" if recipe.refiner_only else "ce"): window["ce"] / window["n"],
                 "lr": lr_at(recipe, step - 1),
-                "tokens_per_s": window["tokens"] / max(window["time"], 1e-9),
+                ("entities_per_s" if recipe.refiner_only else "tokens_per_s"): window["tokens"]
+                / max(window["time"], 1e-9),
                 "scenes_per_s": window["scenes"] / max(window["time"], 1e-9),
                 "elapsed_s": time.perf_counter() - t0,
             }
@@ -964,29 +1051,56 @@ def _errors_by_field(
 
 
 def _loss_sum(
-    net: torch.nn.Module, b: Batch, real: RealSlots | None = None, distance: float = 0.0
+    net: torch.nn.Module,
+    b: Batch,
+    real: RealSlots | None = None,
+    distance: float = 0.0,
+    refine_weight: float = 1.0,
+    *,
+    only_refiner: bool = False,
 ) -> tuple[torch.Tensor, int, torch.Tensor]:
     """The objective summed over the batch's next tokens (their cross-entropy, plus ``distance``
-    times the expected distance of the real-valued ones), the number of tokens, and the summed
-    cross-entropy alone (detached, for the logs)."""
+    times the expected distance of the real-valued ones, plus ``refine_weight`` times the refiner's
+    loss summed over the batch's refiner examples, when it has them), the number of tokens, and the
+    summed cross-entropy alone (detached, for the logs). ``only_refiner``: the refiner's loss summed
+    over its examples, and their number (the decoder does not run)."""
     import torch.nn.functional as F
 
-    logits, target, slots, valid = _next_tokens(net, b)
+    if only_refiner:
+        ex = b.refine
+        _, pred = net(b.voxels, None, None, ex)
+        loss = _unwrap(net).refiner.loss(pred, ex)
+        return loss, len(ex), loss.detach()
+    logits, target, slots, valid, refined = _next_tokens(net, b)
     ce = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
     loss = ce
     if distance > 0 and real is not None:
         sel = valid & real.select(slots)
         if sel.any():
             loss = ce + distance * real.expected_distance(logits[sel], target[sel], slots[sel]).sum()
+    if refined is not None and len(b.refine):
+        loss = loss + refine_weight * _unwrap(net).refiner.loss(refined, b.refine)
     return loss, int(valid.sum()), ce.detach()
 
 
-def _next_tokens(net: torch.nn.Module, b: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Teacher forcing on a batch: the [B, T-1, V] logits, the target tokens and their slots, and
-    the mask of real (not padding) target positions."""
-    logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])  # through DDP's forward, not model.loss
+def _unwrap(net: torch.nn.Module) -> SceneScriptModel:
+    """The model inside DistributedDataParallel (or the model itself)."""
+    return getattr(net, "module", net)
+
+
+def _next_tokens(
+    net: torch.nn.Module, b: Batch
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Teacher forcing on a batch: the [B, T-1, V] logits, the target tokens and their slots, the
+    mask of real (not padding) target positions, and the refiner's output for the batch's refiner
+    examples (None when it has none)."""
+    # Through DDP's forward, not model.loss.
+    if b.refine is not None:
+        logits, refined = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1], b.refine)
+    else:
+        logits, refined = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1]), None
     target, valid = next_token_targets(b.tokens, b.lengths)
-    return logits, target, b.slots[:, 1:], valid
+    return logits, target, b.slots[:, 1:], valid, refined
 
 
 def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:

@@ -32,3 +32,26 @@ def base():
 @pytest.fixture(scope="session")
 def full():
     return load_language(ALL_EXTENSIONS)
+
+
+def tiny_recipe(rooms: Path, out: Path, **kw):
+    """A ``tiny`` training recipe on the toy rooms under ``rooms/data`` (cached in ``rooms/cache``):
+    10 steps of 2 scenes, any yaw, no validation; ``kw`` overrides any key."""
+    from sslang.neural.train import recipe_from
+
+    base = {
+        "data": [str(rooms / "data")],
+        "out": str(out),
+        "steps": 10,
+        "batch_size": 2,
+        "lr": 5e-3,
+        "warmup": 3,
+        "augment": "any",
+        "translate": 0.3,
+        "val_fraction": 0.0,
+        "log_every": 2,
+        "ckpt_every": 4,
+        "cache_dir": str(rooms / "cache"),
+    }
+    base.update(kw)
+    return recipe_from("tiny", base)

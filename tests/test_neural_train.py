@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
 import subprocess
@@ -14,6 +16,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
 from click.testing import CliRunner  # noqa: E402
+from conftest import tiny_recipe  # noqa: E402
 
 from sslang import load_language  # noqa: E402
 from sslang.cli.main import main as cli  # noqa: E402
@@ -35,22 +38,7 @@ def rooms(tmp_path_factory) -> Path:
 
 
 def _recipe(rooms: Path, out: Path, **kw):
-    base = {
-        "data": [str(rooms / "data")],
-        "out": str(out),
-        "steps": 10,
-        "batch_size": 2,
-        "lr": 5e-3,
-        "warmup": 3,
-        "augment": "any",
-        "translate": 0.3,
-        "val_fraction": 0.0,
-        "log_every": 2,
-        "ckpt_every": 4,
-        "cache_dir": str(rooms / "cache"),
-    }
-    base.update(kw)
-    return recipe_from("tiny", base)
+    return tiny_recipe(rooms, out, **kw)
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -103,6 +91,8 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         ),
         ("[model]\nd_model = 64.0\n", ":1:1: error: model config: d_model must be int (got 64.0)"),
         ("[model]\nn_layers = true\n", ":1:1: error: model config: n_layers must be int (got True)"),
+        ("[model]\nrefiner = 30\n", ":1:1: error: model config: refiner must be 0 (none) or a positive multiple of 4"),
+        ("refine_weight = -1.0\n", ":1:1: error: refine_weight must be a finite number >= 0 (got -1.0)"),
         ("steps = [\n", ": error: not a valid recipe ("),
         ('precision = "fp16"\n', ":1:1: error: precision must be fp32 or bf16 (got 'fp16')"),
     ],
@@ -370,12 +360,17 @@ def test_a_fine_tune_can_add_decoder_layers_that_start_as_the_identity(rooms, tm
     assert ft.model.decoder.layers[2].cross_attn.out.weight.abs().sum() > 0  # the new layer trained
 
 
-def test_ddp_two_processes_match_one(rooms, tmp_path):
-    common = ["--config", "tiny", "--data", str(rooms / "data"), "--steps", "3", "--batch-size", "4"]
+@pytest.mark.parametrize("refiner", [False, True], ids=["model", "with-refiner"])
+def test_ddp_two_processes_match_one(rooms, tmp_path, refiner):
+    config = "tiny"
+    if refiner:  # its heads for commands a batch lacks get no gradient, which DDP must not mind
+        config = str(tmp_path / "refiner.toml")
+        Path(config).write_text('[model]\npreset = "tiny"\nrefiner = 32\nrefiner_neighbours = 8\n')
+    common = ["--config", config, "--data", str(rooms / "data"), "--steps", "3", "--batch-size", "4"]
     common += ["--augment", "none", "--translate", "0", "--val-fraction", "0", "--ckpt-every", "3"]
     # Adam turns float-noise differences of near-zero gradients into steps of up to lr: keep lr moderate.
     common += ["--lr", "1e-3", "--warmup", "3"]
-    common += ["--cache-dir", str(rooms / "cache"), "-q"]
+    common += ["--cache-dir", str(rooms / "cache"), "--log-every", "1", "-q"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     ddp = subprocess.run(
         [
@@ -388,9 +383,27 @@ def test_ddp_two_processes_match_one(rooms, tmp_path):
         timeout=300,
     )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
-    one = _recipe(rooms, tmp_path / "one", steps=3, batch_size=4, augment="none", translate=0.0, ckpt_every=3, lr=1e-3)
+    one = _recipe(
+        rooms,
+        tmp_path / "one",
+        steps=3,
+        batch_size=4,
+        augment="none",
+        translate=0.0,
+        ckpt_every=3,
+        lr=1e-3,
+        log_every=1,
+    )
+    if refiner:
+        one = dataclasses.replace(one, model_overrides={"refiner": 32, "refiner_neighbours": 8})
     single = train(one, progress=False)
     assert single["step"] == 3
     a, b = _weights(tmp_path / "ddp" / "model.safetensors"), _weights(tmp_path / "one" / "model.safetensors")
     worst = max(float((a[k] - b[k]).abs().max()) for k in a)
-    assert worst < 1e-6
+    # The refiner's gathers and smooth-L1 add near-zero gradients to the encoder's, which Adam turns
+    # into float-noise steps of up to lr (7.5e-6 measured); the objective itself is the same.
+    assert worst < (2e-5 if refiner else 1e-6)
+    # Step 1's objective, before any update, is the same to float rounding.
+    first = [json.loads((tmp_path / r / "metrics.jsonl").read_text().splitlines()[0]) for r in ("ddp", "one")]
+    assert first[0]["step"] == first[1]["step"] == 1
+    assert abs(first[0]["loss"] - first[1]["loss"]) < 1e-6 * abs(first[1]["loss"])

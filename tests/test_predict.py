@@ -262,18 +262,34 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
     # the architecture and the target order of the shipped weights.
     import importlib.resources
 
-    from sslang.neural.model import PRESETS
+    from sslang.neural.model import PRESETS, config_from_dict
     from sslang.neural.train import recipe_from
 
     path = _shipped()
     shipped = importlib.resources.files("sslang.neural") / "shipped"
     stages = {
         name: recipe_from(str(shipped / f"{name}.toml"))
-        for name in ("rooms", "ase", "ase2", "ase3", "ase4", "ase5", "ase6", "ase7", "ase8", "ase9", "ase10", "small")
+        for name in (
+            "rooms",
+            "ase",
+            "ase2",
+            "ase3",
+            "ase4",
+            "ase5",
+            "ase6",
+            "ase7",
+            "ase8",
+            "ase9",
+            "ase10",
+            "ase11",
+            "small",
+        )
     }
     meta = read_metadata(path)
     last = stages["small"]
-    assert PRESETS[last.model].as_dict() == meta["config"]
+    assert config_from_dict({**PRESETS[last.model].as_dict(), **last.model_overrides}) == config_from_dict(
+        meta["config"]
+    )
     assert last.order == meta["train_args"]["order"] and last.distance_loss == meta["train_args"]["distance_loss"]
     assert last.steps == meta["step"] == meta["train_args"]["steps"]
     assert last.min_seen == meta["train_args"]["min_seen"]

@@ -102,7 +102,8 @@ def info_command(checkpoint: str, as_json: bool) -> None:
     lines = [
         f"checkpoint   {checkpoint}",
         f"step         {meta['step']}   (sslang {meta['sslang_version']}, torch {meta['torch_version']})",
-        f"parameters   {_count(p['total'])} (encoder {_count(p['encoder'])}, decoder {_count(p['decoder'])})",
+        f"parameters   {_count(p['total'])} (encoder {_count(p['encoder'])}, decoder {_count(p['decoder'])}"
+        + (f", refiner {_count(p['refiner'])})" if "refiner" in p else ")"),
         "config       " + ", ".join(f"{k}={v}" for k, v in cfg.items()),
         f"profile      {meta['profile']} ({meta['vocab_size']} tokens, {meta['n_slots']} slots)",
         f"language     {lang['hash'][:16]}  extensions: {', '.join(lang['extensions']) or '(none)'}",
@@ -138,4 +139,14 @@ def info_command(checkpoint: str, as_json: bool) -> None:
                         f"    {name[len(cmd) + 1 :]:<12} {f['within_10cm']:6.1%} within 10 cm, median error "
                         f"{f['median']:.3f} (writing the median: {f['constant']:.3f})"
                     )
+        refined = val.get("val_refine_error") or {}
+        if refined:
+            # From the true entities drawn off as in training: what the refiner corrects, and the
+            # error of not correcting (a point) or of writing the median (a size).
+            lines.append("  refiner      median error per output, from points drawn off as in training:")
+            for name, f in refined.items():
+                lines.append(
+                    f"    {name:<22} {f['median']:.3f} m (uncorrected or the median: {f['constant']:.3f}; "
+                    f"{f['values']} values)"
+                )
     click.echo("\n".join(lines))

@@ -377,6 +377,12 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     "cores), where a scene "
     "decodes alone (one input, or --batch 1). 0: off.",
 )
+@click.option(
+    "--no-refine",
+    is_flag=True,
+    help="Keep the decoder's own sizes and centres of openings and objects: skip the model's refiner "
+    "(which reads them again from the scan around each one), where the model has one.",
+)
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary.")
 @ext_option
@@ -395,6 +401,7 @@ def predict_command(
     device: str,
     int8: bool,
     draft: int,
+    no_refine: bool,
     force: bool,
     quiet: bool,
     exts: tuple[str, ...],
@@ -464,7 +471,7 @@ def predict_command(
                 )
         else:
             selected = _installed_language(meta)
-        predictor = Predictor.from_checkpoint(ckpt, language=selected, device=device, int8=int8)
+        predictor = Predictor.from_checkpoint(ckpt, language=selected, device=device, int8=int8, refine=not no_refine)
     except (SslangError, OSError) as e:
         fail(str(e))
     lang = predictor.language
@@ -473,6 +480,8 @@ def predict_command(
     reach = coordinate_reach(lang, predictor.profile)
     step = predictor.info.get("step", "?")
     how = _describe(sampling, samples, beam, seed) + (", int8 decoder" if int8 else "")
+    if predictor.refine:
+        how += ", refined"
     header = [f"predicted by sslang predict: {ckpt.name} (step {step}), {how}"]
     if (p := _pragma(lang)) is not None:
         header.insert(0, p)

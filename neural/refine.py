@@ -1,0 +1,544 @@
+"""The refiner: each opening's and object's extents (and centre), read again from the encoder
+tokens around it after the decoder has written it.
+
+Why: the decoder places openings well but writes typical sizes (a door's width is off by what
+writing the median would be; README, "Why openings lag"), while a probe on the same encoder tokens
+reads a window's width four times better. The refiner is that probe, made part of the model: for an
+entity the decoder wrote, it takes the ``neighbours`` encoder tokens nearest the entity's point,
+each with its features and its position in the entity's frame, pools them with attention, and
+regresses a correction of the point (in the frame: along, across, up) and every size.
+
+Which commands it refines, and in which frame, follows from the declarations alone
+(:func:`refinables`), so a user's command gets it without code:
+
+- a command with exactly one point (``coord{axis}`` parameters sharing a prefix, x, y and z:
+  ``position_x, position_y, position_z``) and at least one size (a ``real`` in metres that is not a
+  coordinate: ``width``, ``scale_x``): its point and its sizes;
+- a command with exactly two points (a segment: a wall's ``a`` and ``b``): each distinct endpoint,
+  once for every entity that ends there (walls that meet keep meeting), in the world's frame;
+- its frame: the yaw of its ``angle`` parameter (a box's ``angle_z``), else the plan direction of
+  the entity its first reference names, when that command has two points (a door's wall: from its
+  ``a`` to its ``b`` corner), else the world's axes (also for sizes along the world's axes,
+  ``size_x`` and ``size_y`` with no yaw).
+
+A command with more points (a Bezier wall: its control points need not lie on the scan) is not
+refined; nor is a one-point command with no size.
+
+Training (``sslang train`` with ``[model] refiner = H``; ``refiner_only = true`` to train it alone
+on a frozen model) draws each true entity's point off by a random offset in its frame (about the
+decoder's own error), and asks for the offset back and the true sizes (smooth L1, metres).
+
+>>> from sslang import load_language
+>>> for r in refinables(load_language()):
+...     print(r.command, r.points[0], r.sizes, r.yaw or r.host or "world")
+make_wall ('a_x', 'a_y', 'a_z') () world
+make_door ('position_x', 'position_y', 'position_z') ('width', 'height') ('wall0_id', 'make_wall')
+make_window ('position_x', 'position_y', 'position_z') ('width', 'height') ('wall0_id', 'make_wall')
+make_bbox ('position_x', 'position_y', 'position_z') ('scale_x', 'scale_y', 'scale_z') angle_z
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sslang.language import Language
+from sslang.scene import Entity, Scene
+from sslang.transform import YAW_TYPE, command_transform
+from sslang.values import Real, Ref
+
+__all__ = [
+    "CORNER_JITTER",
+    "JITTER",
+    "Refinable",
+    "RefineExamples",
+    "Refiner",
+    "examples_from_scene",
+    "refinables",
+    "refine_errors",
+    "refine_scene",
+    "refine_scenes",
+]
+
+#: Standard deviation (m) of the training draws of an entity's point, along / across / up its frame:
+#: about the free-running decoder's error on held-out windows (median 0.12 m in 3D).
+JITTER = (0.12, 0.04, 0.08)
+#: The same for a segment's endpoints (x, y, z): about the decoder's error at wall corners.
+CORNER_JITTER = (0.05, 0.05, 0.03)
+#: Axes a point's keys end with.
+_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class Refinable:
+    """One command the refiner corrects: its points' keys, its sizes, and where its frame comes from.
+
+    With one point, the point and the sizes are refined in the entity's frame; with two (a segment:
+    a wall), each endpoint is refined where it lies, once for all the entities that share it (walls
+    that meet keep meeting), in the world's frame, and no size is."""
+
+    command: str
+    points: tuple[tuple[str, str, str], ...]
+    sizes: tuple[str, ...]
+    yaw: str | None = None
+    host: tuple[str, str] | None = None  # (reference key, referenced command with two points)
+
+    @property
+    def segment(self) -> bool:
+        """Two points: its examples are its endpoints, not its entities."""
+        return len(self.points) == 2
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """What the refiner writes for it: the point's correction in the frame, then each size."""
+        return ("x", "y", "z") if self.segment else ("along", "across", "up", *self.sizes)
+
+
+def _points(decl) -> dict[str, dict[str, str]]:
+    """A command's ``coord{axis}`` parameters grouped by prefix: {prefix: {axis: key}}."""
+    groups: dict[str, dict[str, str]] = {}
+    for p in decl.params:
+        t = p.type
+        if isinstance(t, Real) and t.axis in _AXES and p.key.endswith(t.axis):
+            groups.setdefault(p.key[: -len(t.axis)], {})[t.axis] = p.key
+    return groups
+
+
+def refinables(language: Language) -> tuple[Refinable, ...]:
+    """The commands of ``language`` the refiner corrects, in the language's order (computed once)."""
+    cached = language._cache.get("refinables")
+    if cached is not None:
+        return cached
+    out = []
+    for name in language.order:
+        decl = language.commands[name]
+        groups = list(_points(decl).values())
+        if not groups or any(set(g) != set(_AXES) for g in groups):
+            continue  # no point, or a coordinate without its x, y and z
+        points = tuple((g["x"], g["y"], g["z"]) for g in groups)
+        if len(points) == 2:  # a segment (a wall): its endpoints
+            out.append(Refinable(name, points, ()))
+            continue
+        if len(points) != 1:  # control points (a Bezier wall's) need not lie on what the scan sees
+            continue
+        sizes = tuple(
+            p.key
+            for p in decl.params
+            if isinstance(p.type, Real) and not p.type.axis and p.type.unit == "m" and p.type.min >= 0.0
+        )
+        if not sizes:
+            continue
+        yaw = next((p.key for p in decl.params if p.type.name == YAW_TYPE and not p.key.endswith(("_x", "_y"))), None)
+        host = None
+        # Sizes along the world's axes (size_x, size_y with no yaw: quarter turns swap them) are
+        # read in the world's frame, whatever the entity is attached to.
+        if yaw is None and not command_transform(decl).swaps:
+            for p in decl.params:
+                if isinstance(p.type, Ref) and p.type.command in language.commands:
+                    if len(_points(language.commands[p.type.command])) >= 2:
+                        host = (p.key, p.type.command)
+                    break
+        out.append(Refinable(name, points, sizes, yaw, host))
+    result = tuple(out)
+    language._cache["refinables"] = result
+    return result
+
+
+def _frame_angle(r: Refinable, entity: Entity, scene: Scene) -> float:
+    """The yaw of the entity's frame: its own yaw, its host's direction, or 0."""
+    if r.yaw is not None:
+        return float(entity[r.yaw])
+    if r.host is not None:
+        host = scene.find(r.host[1], int(entity[r.host[0]]))
+        if host is not None:
+            (a, b) = list(_points(host.decl).values())[:2]
+            dx = float(host[b["x"]]) - float(host[a["x"]])
+            dy = float(host[b["y"]]) - float(host[a["y"]])
+            if dx * dx + dy * dy > 1e-12:
+                return math.atan2(dy, dx)
+    return 0.0
+
+
+@dataclass
+class RefineExamples:
+    """What to refine, as arrays: which scene of the batch, which refinable command, the point
+    (the model's frame: metres from the cloud's minimum corner), the frame's yaw, and the targets
+    (the point's correction in the frame, then the sizes; ``valid`` marks the real ones). ``uses``:
+    for each example, the (entity index, point index) pairs its correction moves: one for an
+    opening or a box, every wall that ends there for a wall endpoint."""
+
+    scene: torch.Tensor  # [E] int64
+    command: torch.Tensor  # [E] int64, index into refinables()
+    anchor: torch.Tensor  # [E, 3]
+    angle: torch.Tensor  # [E]
+    target: torch.Tensor  # [E, 3 + S]
+    valid: torch.Tensor  # [E, 3 + S] bool
+    uses: list[tuple[tuple[int, int], ...]]
+
+    def __len__(self) -> int:
+        return len(self.command)
+
+    @staticmethod
+    def concat(parts: Sequence[RefineExamples]) -> RefineExamples:
+        """One batch's examples; part ``i``'s examples get scene index ``i``."""
+        cat = torch.cat
+        return RefineExamples(
+            cat([torch.full((len(p),), i, dtype=torch.int64) for i, p in enumerate(parts)]),
+            cat([p.command for p in parts]),
+            cat([p.anchor for p in parts]),
+            cat([p.angle for p in parts]),
+            cat([p.target for p in parts]),
+            cat([p.valid for p in parts]),
+            [u for p in parts for u in p.uses],
+        )
+
+    def to(self, device) -> RefineExamples:
+        return RefineExamples(
+            self.scene.to(device),
+            self.command.to(device),
+            self.anchor.to(device),
+            self.angle.to(device),
+            self.target.to(device),
+            self.valid.to(device),
+            self.uses,
+        )
+
+    def select(self, rows: Sequence[int]) -> RefineExamples:
+        """The examples ``rows``, in that order."""
+        rows = list(rows)
+        return RefineExamples(
+            self.scene[rows],
+            self.command[rows],
+            self.anchor[rows],
+            self.angle[rows],
+            self.target[rows],
+            self.valid[rows],
+            [self.uses[j] for j in rows],
+        )
+
+
+def n_outputs(language: Language) -> int:
+    """The width of the refiner's output: 3 point corrections, then the most sizes of any command."""
+    return 3 + max((len(r.sizes) for r in refinables(language)), default=0)
+
+
+def examples_from_scene(
+    scene: Scene,
+    language: Language,
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    rng: np.random.Generator | None = None,
+    jitter: Sequence[float] = JITTER,
+) -> RefineExamples:
+    """Every refinable entity of ``scene`` (and every distinct endpoint of its walls). With ``rng``,
+    each point is drawn off by a normal offset of ``jitter`` (m) in its frame (``CORNER_JITTER`` for
+    an endpoint) and the target asks for it back (training); without, the points are as written and
+    the targets are the written sizes (what the refiner is applied to).
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> s = lang.read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=0.0, b_y=4.0, b_z=0.0, height=2.5, "
+    ...               "thickness=0.0\\nmake_door, id=1000, wall0_id=0, wall1_id=-1, position_x=0.0, "
+    ...               "position_y=2.0, position_z=1.0, width=0.9, height=2.0")
+    >>> ex = examples_from_scene(s, lang, origin=(-1.0, 0.0, 0.0))
+    >>> ex.uses, ex.anchor.tolist()
+    ([((0, 0),), ((0, 1),), ((1, 0),)], [[1.0, 0.0, 0.0], [1.0, 4.0, 0.0], [1.0, 2.0, 1.0]])
+    >>> round(float(ex.angle[2]), 4), [round(float(x), 6) for x in ex.target[2, 3:5]]
+    (1.5708, [0.9, 2.0])
+    """
+    table = refinables(language)
+    index = {r.command: i for i, r in enumerate(table)}
+    width = n_outputs(language)
+    base = np.asarray(origin, dtype=np.float64)
+    cmd, anchor, angle, target, valid, uses = [], [], [], [], [], []
+
+    def add(i: int, point: np.ndarray, theta: float, sizes: Sequence[float], spread: Sequence[float], used) -> None:
+        t = np.zeros(width)
+        v = np.zeros(width, dtype=bool)
+        v[: 3 + len(sizes)] = True
+        t[3 : 3 + len(sizes)] = sizes
+        p = point - base
+        if rng is not None:
+            off = rng.normal(0.0, 1.0, 3) * np.asarray(spread)
+            c, s = math.cos(theta), math.sin(theta)
+            p = p + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1], off[2]])
+            t[:3] = -off
+        cmd.append(i)
+        anchor.append(p)
+        angle.append(theta)
+        target.append(t)
+        valid.append(v)
+        uses.append(tuple(used))
+
+    corners: dict[tuple[int, tuple[float, ...]], list[tuple[int, int]]] = {}
+    for k, e in enumerate(scene):
+        i = index.get(e.command)
+        if i is None:
+            continue
+        r = table[i]
+        if r.segment:  # gathered first: walls that meet share the endpoint's one example
+            for j, keys in enumerate(r.points):
+                corners.setdefault((i, tuple(float(e[key]) for key in keys)), []).append((k, j))
+            continue
+        point = np.array([float(e[key]) for key in r.points[0]])
+        add(i, point, _frame_angle(r, e, scene), [float(e[key]) for key in r.sizes], jitter, [(k, 0)])
+    openings = len(cmd)
+    for (i, point), used in corners.items():
+        add(i, np.array(point), 0.0, (), CORNER_JITTER, used)
+    order = list(range(openings, len(cmd))) + list(range(openings))  # endpoints first, as walls come first
+    n = len(cmd)
+    return RefineExamples(
+        torch.zeros(n, dtype=torch.int64),
+        torch.tensor(cmd, dtype=torch.int64),
+        torch.tensor(np.array(anchor).reshape(n, 3), dtype=torch.float32),
+        torch.tensor(angle, dtype=torch.float32),
+        torch.tensor(np.array(target).reshape(n, width), dtype=torch.float32),
+        torch.tensor(np.array(valid).reshape(n, width), dtype=torch.bool),
+        uses,
+    ).select(order)
+
+
+_BANDS = 6
+
+
+def _offset_features(r: torch.Tensor, bands: int = _BANDS) -> torch.Tensor:
+    """Offsets [..., 3] (m, in the frame) → themselves, their magnitudes, and sines and cosines at
+    wavelengths from 0.25 m to 8 m: an MLP then resolves an edge within a token's 80 cm cell."""
+    freqs = (2.0 * math.pi / 8.0) * (2.0 ** torch.arange(bands, device=r.device, dtype=r.dtype))
+    x = r[..., None] * freqs  # [..., 3, bands]
+    return torch.cat([r, r.abs(), torch.sin(x).flatten(-2), torch.cos(x).flatten(-2)], dim=-1)
+
+
+class Refiner(nn.Module):
+    """Corrections of refinable entities from the encoder tokens nearest each one.
+
+    ``forward(memory, mask, positions, ex)``: memory [B, M, d], mask [B, M], token positions
+    [B, M, 3] (m, the model's frame), examples → [E, 3 + S]: the point's correction in the frame
+    and each size, in metres (S: the most sizes of any command; a command's unused columns are 0).
+    Each command has its own query and output head, named by the command (``head.make_door``), so
+    a checkpoint loads into a language with more commands by name (:meth:`complete_state`).
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> r = Refiner(16, refinables(lang), hidden=32)
+    >>> sorted(r.heads)
+    ['make_bbox', 'make_door', 'make_wall', 'make_window']
+    """
+
+    def __init__(
+        self, d_model: int, commands: Sequence[Refinable], hidden: int = 128, neighbours: int = 48, heads: int = 4
+    ):
+        super().__init__()
+        if hidden % heads:
+            raise ValueError(f"refiner width {hidden} must be a multiple of its {heads} heads")
+        self.names = [r.command for r in commands]
+        self.neighbours, self.n_heads = neighbours, heads
+        self.n_out = 3 + max((len(r.sizes) for r in commands), default=0)
+        self.norm = nn.LayerNorm(d_model)
+        offsets = 3 * 2 + 3 * 2 * _BANDS
+        self.token = nn.Sequential(
+            nn.Linear(d_model + offsets, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU()
+        )
+        self.key = nn.Linear(hidden, hidden)
+        self.queries = nn.ParameterDict({r.command: nn.Parameter(torch.randn(hidden) * 0.02) for r in commands})
+        self.heads = nn.ModuleDict(
+            {
+                r.command: nn.Sequential(nn.Linear(3 * hidden, hidden), nn.GELU(), nn.Linear(hidden, 3 + len(r.sizes)))
+                for r in commands
+            }
+        )
+        # Which heads have trained (1) or not (0): a head that never saw an example (a command the
+        # training data lacks, or one added by loading into a wider language) is never applied.
+        # Buffers, so that DistributedDataParallel keeps them equal across ranks.
+        for r in commands:
+            self.register_buffer(f"trained_{r.command}", torch.zeros(()))
+
+    def is_trained(self, command: str) -> bool:
+        """Whether ``command``'s head has been through training (see :meth:`forward`)."""
+        flag = getattr(self, f"trained_{command}", None)
+        return flag is not None and bool(flag > 0)
+
+    def forward(
+        self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
+    ) -> torch.Tensor:
+        n = len(ex)
+        out = memory.new_zeros((n, self.n_out))
+        if n == 0:
+            return out
+        mem, pos, m = memory[ex.scene], positions[ex.scene], mask[ex.scene]  # [E, M, ...]
+        d2 = ((pos - ex.anchor[:, None, :]) ** 2).sum(-1).masked_fill(~m, float("inf"))
+        k = min(self.neighbours, d2.shape[1])
+        dist, idx = d2.topk(k, dim=1, largest=False)  # [E, K]
+        feats = torch.gather(mem, 1, idx[..., None].expand(-1, -1, mem.shape[-1]))
+        rel = torch.gather(pos, 1, idx[..., None].expand(-1, -1, 3)) - ex.anchor[:, None, :]
+        c, s = torch.cos(ex.angle)[:, None], torch.sin(ex.angle)[:, None]
+        local = torch.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
+        h = self.token(torch.cat([self.norm(feats), _offset_features(local)], -1))  # [E, K, H]
+        real = torch.isfinite(dist)
+        e = torch.stack([self.queries[self.names[int(i)]] for i in ex.command])  # [E, H]
+        hd = h.shape[-1] // self.n_heads
+        q = e.view(n, 1, self.n_heads, hd)
+        key = self.key(h).view(n, k, self.n_heads, hd)
+        w = ((q * key).sum(-1) / math.sqrt(hd)).masked_fill(~real[..., None], float("-inf")).softmax(1)
+        pooled = (w[..., None] * h.view(n, k, self.n_heads, hd)).sum(1).reshape(n, -1)
+        peak = h.masked_fill(~real[..., None], float("-inf")).amax(1)
+        joined = torch.cat([pooled, peak, e], -1)
+        if self.training and torch.is_grad_enabled():
+            for i in ex.command.unique().tolist():
+                getattr(self, f"trained_{self.names[i]}").fill_(1.0)
+        for i in ex.command.unique().tolist():
+            rows = ex.command == i
+            y = self.heads[self.names[i]](joined[rows])
+            out = _put(out, rows, y)
+        if self.training and torch.is_grad_enabled():
+            # DistributedDataParallel needs a gradient for every parameter at every step: the heads
+            # of commands this batch lacks get zeros (in one process too, so that both train alike).
+            out = out + 0.0 * sum(p.sum() for p in self.parameters())
+        return out
+
+    def loss(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
+        """Smooth-L1 (β = 2 cm, metres) of each example's real outputs, averaged over its outputs and
+        summed over the examples."""
+        err = F.smooth_l1_loss(pred, ex.target, beta=0.02, reduction="none") * ex.valid
+        return (err.sum(1) / ex.valid.sum(1).clamp(min=1)).sum()
+
+    def complete_state(self, state: dict[str, torch.Tensor], prefix: str = "refiner.") -> dict[str, torch.Tensor]:
+        """``state`` with this refiner's rows for commands it lacks (a language with a new command,
+        or a command with another number of sizes): a new command's query starts at the mean of the
+        others', its head as built (fresh), and it is marked untrained, so it is not applied until a
+        training run has given it examples."""
+        out = dict(state)
+        own = self.state_dict()
+        olds = [v for k, v in state.items() if k.startswith(prefix + "queries.")]
+        for k, v in own.items():
+            key = prefix + k
+            if key in out and out[key].shape == v.shape:
+                continue
+            if k.startswith("queries.") and olds:
+                out[key] = torch.stack(olds).mean(0)
+            elif k.startswith("trained_"):
+                out[key] = torch.zeros(())
+            else:
+                out[key] = v.detach().clone()
+                if k.startswith(("heads.", "queries.")):  # a fresh head has not trained
+                    out[prefix + "trained_" + k.split(".")[1]] = torch.zeros(())
+        return out
+
+
+def _put(out: torch.Tensor, rows: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``out`` with ``y`` in its ``rows`` and first ``y.shape[1]`` columns (out of place, for autograd)."""
+    pad = torch.zeros((len(y), out.shape[1] - y.shape[1]), dtype=y.dtype, device=y.device)
+    return out.masked_scatter(rows[:, None].expand_as(out), torch.cat([y, pad], 1)) if len(y) else out
+
+
+#: Refined values are written to 0.1 mm: they are regressions, finer than the tokenizer's grid
+#: (5 cm for coordinates), whose rounding alone would cost up to 2.5 cm per coordinate.
+_DIGITS = 4
+
+
+def _clamped(value: float, t: Real) -> float:
+    """``value`` to 0.1 mm, inside the type's range."""
+    return float(min(max(round(value, _DIGITS), t.min), t.max))
+
+
+def refine_scene(
+    scene: Scene,
+    language: Language,
+    pred: torch.Tensor,
+    ex: RefineExamples,
+) -> Scene:
+    """``scene`` with the refiner's output ``pred`` [E, 3 + S] written where ``ex`` says: each point
+    moved by its correction (rotated back to the world; a wall endpoint in every wall that shares it),
+    each size replaced, to 0.1 mm and inside the declared ranges (a size at least 0.1 mm). Entities
+    that are not refinable are unchanged."""
+    table = refinables(language)
+    entities = list(scene)
+    p = pred.detach().double().cpu().numpy()
+    for j, used in enumerate(ex.uses):
+        r = table[int(ex.command[j])]
+        if not np.isfinite(p[j, : len(r.outputs)]).all():
+            continue  # a broken refiner (NaN weights) leaves the decoder's values, never NaN in a scene
+        theta = float(ex.angle[j])
+        c, s = math.cos(theta), math.sin(theta)
+        du, dv, dz = p[j, :3]
+        move = (c * du - s * dv, s * du + c * dv, dz)
+        for k, point in used:
+            e = entities[k]
+            changes: dict[str, float] = {}
+            for key, dm in zip(r.points[point], move, strict=True):
+                changes[key] = _clamped(float(e[key]) + dm, e.decl.params[e.decl.index(key)].type)
+            for i, key in enumerate(r.sizes):
+                t = e.decl.params[e.decl.index(key)].type
+                changes[key] = max(_clamped(float(p[j, 3 + i]), t), min(10.0**-_DIGITS, t.max))
+            entities[k] = e.replace(**changes)
+    return scene.replace(entities)
+
+
+@torch.no_grad()
+def refine_scenes(
+    refiner: Refiner,
+    scenes: Sequence[Scene],
+    language: Language,
+    memory: torch.Tensor,
+    mask: torch.Tensor,
+    centres: torch.Tensor,
+    origins: Sequence[Sequence[float]],
+    keep: Sequence[int] | None = None,
+) -> list[Scene]:
+    """Decoded ``scenes`` (world coordinates; scene ``i`` read from row ``i`` of the encoder's
+    ``memory``, ``mask`` and ``centres``, its frame starting at ``origins[i]``), refined. The first
+    ``keep[i]`` entities of scene ``i`` (a given prefix: the user's own) stay as they are, and so do
+    the entities of a command whose head never trained (:meth:`Refiner.is_trained`)."""
+    parts = []
+    ready = torch.tensor([refiner.is_trained(r.command) for r in refinables(language)], dtype=torch.bool)
+    for i, scene in enumerate(scenes):
+        ex = examples_from_scene(scene, language, origins[i])
+        skip = 0 if keep is None else int(keep[i])
+        if skip or not bool(ready.all()):
+            # A wall endpoint shared with a given wall stays too: the walls keep meeting there.
+            ex = ex.select(
+                [j for j, u in enumerate(ex.uses) if bool(ready[ex.command[j]]) and all(k >= skip for k, _ in u)]
+            )
+        parts.append(ex)
+    batch = RefineExamples.concat(parts).to(memory.device)
+    pred = refiner(memory, mask, centres, batch).cpu()
+    out, start = [], 0
+    for scene, ex in zip(scenes, parts, strict=True):
+        out.append(refine_scene(scene, language, pred[start : start + len(ex)], ex) if len(ex) else scene)
+        start += len(ex)
+    return out
+
+
+def refine_errors(pred: torch.Tensor, ex: RefineExamples, table: Sequence[Refinable]) -> dict[str, dict[str, float]]:
+    """Per ``command.output``: the refiner's median absolute error (m) on examples ``ex``, beside
+    ``constant``: that of making no correction of the point, or of writing the sizes' median (the
+    error of a refiner that learned nothing).
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> s = lang.read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, "
+    ...               "thickness=0.0\\nmake_door, id=1000, wall0_id=0, wall1_id=-1, position_x=1.0, "
+    ...               "position_y=0.0, position_z=1.0, width=0.9, height=2.0")
+    >>> ex = examples_from_scene(s, lang)
+    >>> refine_errors(ex.target, ex, refinables(lang))["make_door.width"]
+    {'median': 0.0, 'constant': 0.0, 'values': 1}
+    """
+    out: dict[str, dict[str, float]] = {}
+    for i, r in enumerate(table):
+        rows = ex.command == i
+        if not rows.any():
+            continue
+        for j, name in enumerate(r.outputs):
+            t, p = ex.target[rows, j], pred[rows, j]
+            base = t.abs() if j < 3 else (t - t.median()).abs()
+            out[f"{r.command}.{name}"] = {
+                "median": round(float((p - t).abs().median()), 6),
+                "constant": round(float(base.median()), 6),
+                "values": int(rows.sum()),
+            }
+    return out
