@@ -1,12 +1,12 @@
-"""The refiner: each opening's and object's extents (and centre), read again from the encoder
-tokens around it after the decoder has written it.
+"""The refiner: each opening's and object's centre and sizes, and each wall endpoint, read again
+from the encoder tokens around them after the decoder has written them.
 
 Why: the decoder places openings well but writes typical sizes (a door's width is off by what
-writing the median would be; README, "Why openings lag"), while a probe on the same encoder tokens
-reads a window's width four times better. The refiner is that probe, made part of the model: for an
-entity the decoder wrote, it takes the ``neighbours`` encoder tokens nearest the entity's point,
-each with its features and its position in the entity's frame, pools them with attention, and
-regresses a correction of the point (in the frame: along, across, up) and every size.
+writing the median would be; ``neural/shipped/HISTORY.md``, "Why openings lagged"), while a probe
+on the same encoder tokens reads a window's width four times better. The refiner is that probe,
+made part of the model: for a point the decoder wrote, it takes the ``neighbours`` encoder tokens
+nearest it, each with its features and its position in the entity's frame, pools them with
+attention, and regresses a correction of the point (in the frame: along, across, up) and every size.
 
 Which commands it refines, and in which frame, follows from the declarations alone
 (:func:`refinables`), so a user's command gets it without code:
@@ -25,8 +25,9 @@ A command with more points (a Bezier wall: its control points need not lie on th
 refined; nor is a one-point command with no size.
 
 Training (``sslang train`` with ``[model] refiner = H``; ``refiner_only = true`` to train it alone
-on a frozen model) draws each true entity's point off by a random offset in its frame (about the
-decoder's own error), and asks for the offset back and the true sizes (smooth L1, metres).
+on a frozen model) draws each true point off by a random offset in its frame (about the decoder's
+own error: :data:`JITTER`, :data:`CORNER_JITTER`), and asks for the offset back and the true sizes
+(smooth L1, metres). A head that never saw an example is never applied (:meth:`Refiner.is_trained`).
 
 >>> from sslang import load_language
 >>> for r in refinables(load_language()):
@@ -320,7 +321,7 @@ class Refiner(nn.Module):
     ``forward(memory, mask, positions, ex)``: memory [B, M, d], mask [B, M], token positions
     [B, M, 3] (m, the model's frame), examples → [E, 3 + S]: the point's correction in the frame
     and each size, in metres (S: the most sizes of any command; a command's unused columns are 0).
-    Each command has its own query and output head, named by the command (``head.make_door``), so
+    Each command has its own query and output head, named by the command (``heads.make_door``), so
     a checkpoint loads into a language with more commands by name (:meth:`complete_state`).
 
     >>> from sslang import load_language
