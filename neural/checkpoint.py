@@ -41,9 +41,7 @@ from sslang.errors import SslangError
 from sslang.language import Language, build_language, load_language
 from sslang.tokenizer import NativeTokenizer, Tokenizer
 
-from .decoder import value_table
 from .model import SceneScriptModel, config_from_dict
-from .refine import refinables
 
 __all__ = ["Checkpoint", "CheckpointError", "load_checkpoint", "read_metadata", "save_checkpoint", "vocabulary_tables"]
 
@@ -259,7 +257,7 @@ def load_checkpoint(path: str | Path, language: Language | None = None, *, profi
         tok = lang.tokenizer(ck_profile)
         state = remap_state(state, meta["vocabulary"], vocabulary_tables(tok), where=str(path))
         remapped = True
-    model = SceneScriptModel(config, tok.vocab_size, tok.n_slots, value_table(tok), refinables(lang))
+    model = SceneScriptModel.for_tokenizer(config, tok)
     if model.refiner is not None:  # a command the file has no head for gets a fresh one, not applied
         state = model.refiner.complete_state(state)
     try:

@@ -218,6 +218,14 @@ class SceneScriptModel(nn.Module):
         )
         self.refiner = Refiner(c.d_model, refine, c.refiner, c.refiner_neighbours) if c.refiner else None
 
+    @classmethod
+    def for_tokenizer(cls, config: ModelConfig, tokenizer: Tokenizer) -> SceneScriptModel:
+        """A fresh model of ``config`` for a tokenizer's vocabulary, slots, value table and refinable
+        commands (its config as given: :func:`build_model` also fits ``max_length`` to the tokenizer)."""
+        return cls(
+            config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer), refinables(tokenizer.language)
+        )
+
     def parameter_counts(self) -> dict[str, int]:
         """Parameters of the encoder, the decoder (and the refiner, when there is one), and in all."""
         counts = {"encoder": sum(p.numel() for p in self.encoder.parameters())}
@@ -451,6 +459,4 @@ def build_model(config: ModelConfig | str, tokenizer: Tokenizer) -> SceneScriptM
         config = PRESETS[config]
     if config.max_length > tokenizer.max_length:
         config = dataclasses.replace(config, max_length=tokenizer.max_length)
-    return SceneScriptModel(
-        config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer), refinables(tokenizer.language)
-    )
+    return SceneScriptModel.for_tokenizer(config, tokenizer)

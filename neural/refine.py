@@ -199,34 +199,26 @@ class RefineExamples:
             [u for p in parts for u in p.uses],
         )
 
+    def _map(self, f, uses: list[tuple[tuple[int, int], ...]]) -> RefineExamples:
+        """The same examples with ``f`` applied to every tensor, and ``uses``."""
+        return RefineExamples(*(f(getattr(self, k)) for k in _TENSORS), uses)
+
     def to(self, device) -> RefineExamples:
-        return RefineExamples(
-            self.scene.to(device),
-            self.command.to(device),
-            self.anchor.to(device),
-            self.angle.to(device),
-            self.target.to(device),
-            self.valid.to(device),
-            self.uses,
-        )
+        return self._map(lambda t: t.to(device), self.uses)
 
     def select(self, rows: Sequence[int]) -> RefineExamples:
         """The examples ``rows``, in that order."""
         rows = list(rows)
-        return RefineExamples(
-            self.scene[rows],
-            self.command[rows],
-            self.anchor[rows],
-            self.angle[rows],
-            self.target[rows],
-            self.valid[rows],
-            [self.uses[j] for j in rows],
-        )
+        return self._map(lambda t: t[rows], [self.uses[j] for j in rows])
 
 
-def n_outputs(language: Language) -> int:
+#: RefineExamples' tensor fields, in order.
+_TENSORS = ("scene", "command", "anchor", "angle", "target", "valid")
+
+
+def _width(commands: Sequence[Refinable]) -> int:
     """The width of the refiner's output: 3 point corrections, then the most sizes of any command."""
-    return 3 + max((len(r.sizes) for r in refinables(language)), default=0)
+    return 3 + max((len(r.sizes) for r in commands), default=0)
 
 
 def examples_from_scene(
@@ -254,7 +246,7 @@ def examples_from_scene(
     """
     table = refinables(language)
     index = {r.command: i for i, r in enumerate(table)}
-    width = n_outputs(language)
+    width = _width(table)
     base = np.asarray(origin, dtype=np.float64)
     cmd, anchor, angle, target, valid, uses = [], [], [], [], [], []
 
@@ -339,7 +331,7 @@ class Refiner(nn.Module):
             raise ValueError(f"refiner width {hidden} must be a multiple of its {heads} heads")
         self.names = [r.command for r in commands]
         self.neighbours, self.n_heads = neighbours, heads
-        self.n_out = 3 + max((len(r.sizes) for r in commands), default=0)
+        self.n_out = _width(commands)
         self.norm = nn.LayerNorm(d_model)
         offsets = 3 * 2 + 3 * 2 * _BANDS
         self.token = nn.Sequential(
@@ -381,7 +373,7 @@ class Refiner(nn.Module):
         local = torch.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
         h = self.token(torch.cat([self.norm(feats), _offset_features(local)], -1))  # [E, K, H]
         real = torch.isfinite(dist)
-        e = torch.stack([self.queries[self.names[int(i)]] for i in ex.command])  # [E, H]
+        e = torch.stack([self.queries[name] for name in self.names])[ex.command]  # [E, H]
         hd = h.shape[-1] // self.n_heads
         q = e.view(n, 1, self.n_heads, hd)
         key = self.key(h).view(n, k, self.n_heads, hd)
@@ -389,14 +381,14 @@ class Refiner(nn.Module):
         pooled = (w[..., None] * h.view(n, k, self.n_heads, hd)).sum(1).reshape(n, -1)
         peak = h.masked_fill(~real[..., None], float("-inf")).amax(1)
         joined = torch.cat([pooled, peak, e], -1)
-        if self.training and torch.is_grad_enabled():
-            for i in ex.command.unique().tolist():
-                getattr(self, f"trained_{self.names[i]}").fill_(1.0)
+        training = self.training and torch.is_grad_enabled()
         for i in ex.command.unique().tolist():
+            if training:
+                getattr(self, f"trained_{self.names[i]}").fill_(1.0)
             rows = ex.command == i
             y = self.heads[self.names[i]](joined[rows])
             out = _put(out, rows, y)
-        if self.training and torch.is_grad_enabled():
+        if training:
             # DistributedDataParallel needs a gradient for every parameter at every step: the heads
             # of commands this batch lacks get zeros (in one process too, so that both train alike).
             out = out + 0.0 * sum(p.sum() for p in self.parameters())

@@ -702,9 +702,7 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     changed = {k: v for k, v in recipe.model_overrides.items() if getattr(old, k) != v}
     if not changed:
         return model
-    grown = SceneScriptModel(
-        dataclasses.replace(old, **changed), tok.vocab_size, tok.n_slots, value_table(tok), refinables(tok.language)
-    )
+    grown = SceneScriptModel.for_tokenizer(dataclasses.replace(old, **changed), tok)
     missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
     # What is missing is the new branch, at its zero start, and the new layers, which start as the
     # identity (each appended after the trained ones).
