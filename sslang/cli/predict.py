@@ -413,6 +413,9 @@ def predict_command(
     folder of scene folders. The output is in world coordinates, one
     '# logp=' confidence per entity, and always valid in the model's
     language (extensions come from the checkpoint; --ext must agree).
+    With a model that has a refiner (the shipped one does), each opening's
+    and box's centre and sizes and each wall endpoint are then read again
+    from the scan around them (--no-refine keeps the decoder's values).
 
     \b
     Examples:
