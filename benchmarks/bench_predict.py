@@ -157,6 +157,23 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
                 "ratio": mo / tr,
             }
         )
+        if pred.find:  # and the finder's: it reads the encoding at every 10 cm of every wall
+            from sslang.neural.find import find_scenes
+
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                find_scenes(model.refiner, [p.scene], [p.entity_logprobs], lang, *encoded, [v.origin])
+            tf = (time.perf_counter() - t0) / reps
+            rows.append(
+                {
+                    "benchmark": "finder, batch 1",
+                    "metric": f"s a scene (anchors along its walls read; {tf / mo:.1%} of predict end to end)",
+                    "value": tf,
+                    "unit": "s",
+                    "baseline": f"predict end to end: {mo:.3g} s",
+                    "ratio": mo / tf,
+                }
+            )
 
     # Where the time goes: reading, voxelizing and encoding are the same in both loops, so the end-to-end
     # ratio can never exceed (common + release decode) / common, however fast the decode is.

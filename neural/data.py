@@ -42,6 +42,7 @@ from sslang.language import Language
 from sslang.transform import command_transform
 from sslang.voxels import VOXEL_SIZE, voxelize
 
+from .find import find_examples
 from .model import VoxelBatch
 from .refine import RefineExamples, examples_from_scene
 
@@ -148,7 +149,8 @@ class SceneDataset(torch.utils.data.Dataset):
     Scenes that do not tokenize (a value out of range, too long for ``max_tokens``) are left out
     and listed in :attr:`skipped` with the reason. With ``refine``, items also hold ``refine``: the
     refiner's examples of the scene (:func:`~neural.refine.examples_from_scene`, points drawn off by
-    a draw seeded like the augmentation's).
+    a draw seeded like the augmentation's); with ``find`` (commands), ``find``: the finder's anchors
+    along its walls (:func:`~neural.find.find_examples`), drawn alike.
     """
 
     def __init__(
@@ -166,6 +168,7 @@ class SceneDataset(torch.utils.data.Dataset):
         min_seen: float = 0.0,
         workers: int = 1,
         refine: bool = False,
+        find: Sequence[str] = (),
     ):
         if order not in ORDERS:
             raise SslangError(f"order must be one of {', '.join(ORDERS)} (got {order!r})")
@@ -182,6 +185,7 @@ class SceneDataset(torch.utils.data.Dataset):
         self.skipped: list[tuple[str, str]] = []
         self.min_seen = min_seen
         self.refine = refine
+        self.find = tuple(find)
         #: scenes left out by ``min_seen``: (folder, share of walls, doors and windows the scan sees)
         self.unseen: list[tuple[str, float]] = []
         folders = [Path(f) for f in folders]
@@ -336,11 +340,14 @@ class SceneDataset(torch.utils.data.Dataset):
             "origin": np.asarray(origin, dtype=np.float64),
             "name": str(e.folder),
         }
+        if (self.refine or self.find) and scene is None:
+            scene = self.language.read_file(e.folder / LANGUAGE_FILE)
         if self.refine:
-            if scene is None:
-                scene = self.language.read_file(e.folder / LANGUAGE_FILE)
             rng = np.random.default_rng([self.seed, self.epoch, index, 11])
             item["refine"] = examples_from_scene(scene, self.language, origin, rng)
+        if self.find:
+            rng = np.random.default_rng([self.seed, self.epoch, index, 13])
+            item["find"] = find_examples(scene, self.language, origin, rng, self.find)
         return item
 
 
@@ -374,6 +381,7 @@ class Batch:
     origins: list[np.ndarray]
     names: list[str]
     refine: RefineExamples | None = None  # the refiner's examples, when the dataset makes them
+    find: RefineExamples | None = None  # the finder's anchors, when the dataset makes them
 
     def to(self, device: Any) -> Batch:
         return Batch(
@@ -384,6 +392,7 @@ class Batch:
             self.origins,
             self.names,
             None if self.refine is None else self.refine.to(device),
+            None if self.find is None else self.find.to(device),
         )
 
 
@@ -411,6 +420,7 @@ def collate(items: Sequence[dict[str, Any]], pad: int = 0, pad_slot: int = 0) ->
         [it["origin"] for it in items],
         [it["name"] for it in items],
         RefineExamples.concat([it["refine"] for it in items]) if items and "refine" in items[0] else None,
+        RefineExamples.concat([it["find"] for it in items]) if items and "find" in items[0] else None,
     )
 
 

@@ -46,6 +46,7 @@ from sslang.scene import Scene
 from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
+from .find import find_scenes
 from .model import DRAFT, SceneScriptModel, VoxelBatch
 from .quantize import quantize_int8
 from .refine import refine_scenes
@@ -98,6 +99,7 @@ class Predictor:
         *,
         int8: bool = False,
         refine: bool = True,
+        find: bool = True,
     ):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         if int8 and self.device.type != "cpu":
@@ -113,6 +115,9 @@ class Predictor:
         self.info: dict[str, Any] = {}
         #: decoded openings and objects are refined (:mod:`sslang.neural.refine`), when the model has a refiner
         self.refine = refine and model.refiner is not None
+        #: openings the decoder missed are searched for along its walls (:mod:`sslang.neural.find`),
+        #: when the model has a finder, before refining
+        self.find = find and self.refine and model.config.finder
 
     @classmethod
     def from_checkpoint(
@@ -123,13 +128,15 @@ class Predictor:
         device: Any = None,
         int8: bool = False,
         refine: bool = True,
+        find: bool = True,
     ) -> Predictor:
         """Load ``path`` (see :func:`~sslang.neural.checkpoint.load_checkpoint`): into its own
         language by default, or into ``language`` (remapped by meaning). ``int8``: decode with int8
         weights in the decoder's linear layers (:func:`~sslang.neural.quantize.quantize_int8`),
-        faster for a large model on a CPU. ``refine``: use the model's refiner, when it has one."""
+        faster for a large model on a CPU. ``refine``: use the model's refiner, when it has one;
+        ``find``: and its finder, when it has one."""
         ck = load_checkpoint(path, language)
-        p = cls(ck.model, ck.language, ck.profile, device, int8=int8, refine=refine)
+        p = cls(ck.model, ck.language, ck.profile, device, int8=int8, refine=refine, find=find)
         p.info = ck.info
         return p
 
@@ -215,16 +222,9 @@ class Predictor:
                     encoded=encoded[:2],
                     draft=draft,
                 )
-                scenes = dec.scenes
-                if self.refine:
-                    scenes = refine_scenes(
-                        self.model.refiner,
-                        scenes,
-                        self.language,
-                        *encoded,
-                        [v.origin for v in voxels],
-                        dec.prefix_entities,
-                    )
+                scenes, logprobs = self._finish(
+                    dec.scenes, dec.entity_logprobs, encoded, [v.origin for v in voxels], dec.prefix_entities
+                )
                 for i, v in enumerate(voxels):
                     lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
                     mean = float(lp.sum() / max(1, len(lp) - 1))
@@ -232,7 +232,7 @@ class Predictor:
                         score[i] = mean
                         best[i] = Prediction(
                             scenes[i],
-                            dec.entity_logprobs[i],
+                            logprobs[i],
                             dec.tokens[i],
                             dec.token_logprobs[i],
                             v.origin.copy(),
@@ -241,6 +241,24 @@ class Predictor:
                         )
             out.extend(p for p in best if p is not None)
         return out
+
+    def _finish(
+        self,
+        scenes: Sequence[Scene],
+        logprobs: Sequence[np.ndarray],
+        encoded: tuple[torch.Tensor, ...] | None,
+        origins: Sequence[np.ndarray],
+        keep: Sequence[int],
+    ) -> tuple[list[Scene], list[np.ndarray]]:
+        """Decoded scenes (and their entities' log-probabilities) → with the openings the finder
+        adds, then refined; as they are without a refiner. ``encoded``: the encoder's (memory, mask,
+        centres) of the scenes; ``keep``: each scene's prefix entities, which stay as given."""
+        scenes, logprobs = list(scenes), list(logprobs)
+        if not self.refine or encoded is None:
+            return scenes, logprobs
+        if self.find:
+            scenes, logprobs = find_scenes(self.model.refiner, scenes, logprobs, self.language, *encoded, origins, keep)
+        return refine_scenes(self.model.refiner, scenes, self.language, *encoded, origins, keep), logprobs
 
     @torch.no_grad()
     def predict_stream(
@@ -308,16 +326,15 @@ class Predictor:
             rows, self.automaton, stream(), batch_size, max_length=cap, sampling=sampling, device=self.device
         ):
             v = voxels.pop(k)
-            scene = dec.scenes[0]
-            if self.refine:
-                [scene] = refine_scenes(
-                    self.model.refiner, [scene], self.language, *encodings.pop(k), [v.origin], dec.prefix_entities
-                )
+            encoded = encodings.pop(k, None)
+            [scene], [logprobs] = self._finish(
+                dec.scenes, dec.entity_logprobs, encoded, [v.origin], dec.prefix_entities
+            )
             yield (
                 k,
                 Prediction(
                     scene,
-                    dec.entity_logprobs[0],
+                    logprobs,
                     dec.tokens[0],
                     dec.token_logprobs[0],
                     v.origin.copy(),

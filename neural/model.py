@@ -35,6 +35,7 @@ from sslang.decoding import GREEDY, Decoded, Sampling, decode
 
 from .decoder import Decoder, KVCache, value_table
 from .encoder import VoxelEncoder
+from .find import findables
 from .refine import Refinable, RefineExamples, Refiner, refinables
 
 if TYPE_CHECKING:
@@ -82,6 +83,9 @@ class ModelConfig:
     refiner: int = 0
     #: encoder tokens the refiner reads around each entity
     refiner_neighbours: int = 48
+    #: the refiner also searches along the decoded walls for the openings the decoder missed
+    #: (``neural.find``); needs a refiner
+    finder: bool = False
 
     def __post_init__(self) -> None:
         # A recipe's [model] table is TOML: "yes" for a switch or 0.5 for a width would otherwise
@@ -95,6 +99,8 @@ class ModelConfig:
             raise ValueError(f"refiner must be 0 (none) or a positive multiple of 4, its heads (got {self.refiner})")
         if self.refiner_neighbours < 1:
             raise ValueError(f"refiner_neighbours must be at least 1 (got {self.refiner_neighbours})")
+        if self.finder and not self.refiner:
+            raise ValueError("finder needs a refiner (refiner > 0): it reads the tokens as the refiner does")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be a multiple of n_heads {self.n_heads}")
         if any(c % self.groups for c in self.enc_channels) or (2 * self.enc_channels[-1]) % self.groups:
@@ -174,7 +180,8 @@ class VoxelBatch:
 class SceneScriptModel(nn.Module):
     """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding.
     ``values``: the tokenizer's value table, needed when ``config.value_features``; ``refine``: the
-    language's refinable commands (:func:`~neural.refine.refinables`), needed when ``config.refiner``."""
+    language's refinable commands (:func:`~neural.refine.refinables`), needed when ``config.refiner``;
+    ``find``: the commands the finder searches for (:func:`~neural.find.findables`), when ``config.finder``."""
 
     def __init__(
         self,
@@ -183,6 +190,7 @@ class SceneScriptModel(nn.Module):
         n_slots: int,
         values: torch.Tensor | None = None,
         refine: Sequence[Refinable] = (),
+        find: Sequence[str] = (),
     ):
         super().__init__()
         if config.value_features and values is None:
@@ -216,15 +224,19 @@ class SceneScriptModel(nn.Module):
             extent_m=c.extent_m,
             position_moments=c.position_moments,
         )
-        self.refiner = Refiner(c.d_model, refine, c.refiner, c.refiner_neighbours) if c.refiner else None
+        self.refiner = (
+            Refiner(c.d_model, refine, c.refiner, c.refiner_neighbours, find=find if c.finder else ())
+            if c.refiner
+            else None
+        )
 
     @classmethod
     def for_tokenizer(cls, config: ModelConfig, tokenizer: Tokenizer) -> SceneScriptModel:
         """A fresh model of ``config`` for a tokenizer's vocabulary, slots, value table and refinable
         commands (its config as given: :func:`build_model` also fits ``max_length`` to the tokenizer)."""
-        return cls(
-            config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer), refinables(tokenizer.language)
-        )
+        lang = tokenizer.language
+        find = [r.command for r in findables(lang)]
+        return cls(config, tokenizer.vocab_size, tokenizer.n_slots, value_table(tokenizer), refinables(lang), find)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters of the encoder, the decoder (and the refiner, when there is one), and in all."""
@@ -246,10 +258,12 @@ class SceneScriptModel(nn.Module):
         tokens: torch.Tensor | None,
         slots: torch.Tensor | None,
         refine: RefineExamples | None = None,
+        find: RefineExamples | None = None,
     ) -> Any:
         """[B, T] input tokens and slots → [B, T, V] next-token logits. With ``refine`` (examples of
-        the scenes' entities), → (logits, the refiner's [E, 3 + S] output); ``tokens`` None skips the
-        decoder (logits None: training the refiner alone)."""
+        the scenes' entities), → (logits, the refiner's [E, 3 + S] output); with ``find`` too (anchors
+        along walls, ``neural.find``), → (logits, that, the finder's [A, 3] output); ``tokens`` None
+        skips the decoder (logits None: training the refiner alone)."""
         if refine is None:
             memory, mask = self.encode(voxels)
             return self.decoder(tokens, slots, memory, mask)
@@ -257,7 +271,9 @@ class SceneScriptModel(nn.Module):
             raise ValueError("this model has no refiner ([model] refiner = 0)")
         memory, mask, centres = self.encode(voxels, centres=True)
         logits = None if tokens is None else self.decoder(tokens, slots, memory, mask)
-        return logits, self.refiner(memory, mask, centres, refine)
+        if find is None:
+            return logits, self.refiner(memory, mask, centres, refine)
+        return logits, self.refiner(memory, mask, centres, refine), self.refiner.find(memory, mask, centres, find)
 
     def loss(
         self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor, lengths: torch.Tensor

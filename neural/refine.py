@@ -199,6 +199,21 @@ class RefineExamples:
             [u for p in parts for u in p.uses],
         )
 
+    @staticmethod
+    def from_lists(cmd, anchor, angle, target, valid, uses, width: int) -> RefineExamples:
+        """One scene's examples (scene index 0) from per-example lists; ``target`` and ``valid``
+        rows of ``width``."""
+        n = len(cmd)
+        return RefineExamples(
+            torch.zeros(n, dtype=torch.int64),
+            torch.tensor(cmd, dtype=torch.int64),
+            torch.tensor(np.array(anchor).reshape(n, 3), dtype=torch.float32),
+            torch.tensor(angle, dtype=torch.float32),
+            torch.tensor(np.array(target).reshape(n, width), dtype=torch.float32),
+            torch.tensor(np.array(valid).reshape(n, width), dtype=torch.bool),
+            list(uses),
+        )
+
     def _map(self, f, uses: list[tuple[tuple[int, int], ...]]) -> RefineExamples:
         """The same examples with ``f`` applied to every tensor, and ``uses``."""
         return RefineExamples(*(f(getattr(self, k)) for k in _TENSORS), uses)
@@ -284,16 +299,7 @@ def examples_from_scene(
     for (i, point), used in corners.items():
         add(i, np.array(point), 0.0, (), CORNER_JITTER, used)
     order = list(range(openings, len(cmd))) + list(range(openings))  # endpoints first, as walls come first
-    n = len(cmd)
-    return RefineExamples(
-        torch.zeros(n, dtype=torch.int64),
-        torch.tensor(cmd, dtype=torch.int64),
-        torch.tensor(np.array(anchor).reshape(n, 3), dtype=torch.float32),
-        torch.tensor(angle, dtype=torch.float32),
-        torch.tensor(np.array(target).reshape(n, width), dtype=torch.float32),
-        torch.tensor(np.array(valid).reshape(n, width), dtype=torch.bool),
-        uses,
-    ).select(order)
+    return RefineExamples.from_lists(cmd, anchor, angle, target, valid, uses, width).select(order)
 
 
 _BANDS = 6
@@ -314,7 +320,9 @@ class Refiner(nn.Module):
     [B, M, 3] (m, the model's frame), examples → [E, 3 + S]: the point's correction in the frame
     and each size, in metres (S: the most sizes of any command; a command's unused columns are 0).
     Each command has its own query and output head, named by the command (``heads.make_door``), so
-    a checkpoint loads into a language with more commands by name (:meth:`complete_state`).
+    a checkpoint loads into a language with more commands by name (:meth:`complete_state`). With
+    ``find`` (command names), :meth:`find` reads anchors along walls with a query and head of its
+    own per command (``finders.make_door``: see :mod:`neural.find`).
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -324,7 +332,13 @@ class Refiner(nn.Module):
     """
 
     def __init__(
-        self, d_model: int, commands: Sequence[Refinable], hidden: int = 128, neighbours: int = 48, heads: int = 4
+        self,
+        d_model: int,
+        commands: Sequence[Refinable],
+        hidden: int = 128,
+        neighbours: int = 48,
+        heads: int = 4,
+        find: Sequence[str] = (),
     ):
         super().__init__()
         if hidden % heads:
@@ -350,55 +364,132 @@ class Refiner(nn.Module):
         # Buffers, so that DistributedDataParallel keeps them equal across ranks.
         for r in commands:
             self.register_buffer(f"trained_{r.command}", torch.zeros(()))
+        # The finder (``neural.find``): per command it searches for along its host walls, a query and
+        # a head of three outputs (presence logit, then the centre's offset along the wall and up),
+        # reading the same pooled tokens.
+        self.finding = list(find)
+        self.find_queries = nn.ParameterDict({c: nn.Parameter(torch.randn(hidden) * 0.02) for c in self.finding})
+        self.finders = nn.ModuleDict(
+            {c: nn.Sequential(nn.Linear(3 * hidden, hidden), nn.GELU(), nn.Linear(hidden, 3)) for c in self.finding}
+        )
+        for c in self.finding:
+            self.register_buffer(f"found_{c}", torch.zeros(()))
 
     def is_trained(self, command: str) -> bool:
         """Whether ``command``'s head has been through training (see :meth:`forward`)."""
         flag = getattr(self, f"trained_{command}", None)
         return flag is not None and bool(flag > 0)
 
-    def forward(
-        self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
+    def is_found(self, command: str) -> bool:
+        """Whether the finder's head for ``command`` has been through training (see :meth:`find`)."""
+        flag = getattr(self, f"found_{command}", None)
+        return flag is not None and bool(flag > 0)
+
+    def _read(
+        self,
+        memory: torch.Tensor,
+        mask: torch.Tensor,
+        positions: torch.Tensor,
+        ex: RefineExamples,
+        queries: torch.Tensor,
+        which: torch.Tensor,
     ) -> torch.Tensor:
+        """The tokens around each example's anchor, in its frame, pooled by its query
+        (``queries[which[e]]``, queries [Q, H]): attention pooling, a max-pool and the query itself →
+        [E, 3H]. Out of training, examples at the same anchor in the same frame (the finder asks for
+        each of its commands at every anchor) read the tokens once."""
         n = len(ex)
-        out = memory.new_zeros((n, self.n_out))
-        if n == 0:
-            return out
-        mem, pos, m = memory[ex.scene], positions[ex.scene], mask[ex.scene]  # [E, M, ...]
-        d2 = ((pos - ex.anchor[:, None, :]) ** 2).sum(-1).masked_fill(~m, float("inf"))
-        k = min(self.neighbours, d2.shape[1])
-        dist, idx = d2.topk(k, dim=1, largest=False)  # [E, K]
-        feats = torch.gather(mem, 1, idx[..., None].expand(-1, -1, mem.shape[-1]))
-        rel = torch.gather(pos, 1, idx[..., None].expand(-1, -1, 3)) - ex.anchor[:, None, :]
-        c, s = torch.cos(ex.angle)[:, None], torch.sin(ex.angle)[:, None]
+        b, m = mask.shape
+        scene, anchor, angle, inv = ex.scene, ex.anchor, ex.angle, None
+        if n > 1 and not (self.training and torch.is_grad_enabled()):
+            rows = torch.cat([scene[:, None].to(anchor.dtype), anchor, angle[:, None]], 1)
+            # numpy's row-wise unique: torch's copies row by row (1.7 ms for 1,400 anchors, here).
+            first, back = np.unique(rows.cpu().numpy(), axis=0, return_index=True, return_inverse=True)[1:]
+            if len(first) < n:
+                pick = torch.from_numpy(first).to(rows.device)
+                scene, anchor, angle = scene[pick], anchor[pick], angle[pick]
+                inv = torch.from_numpy(back.reshape(-1)).to(rows.device)
+        d2 = ((positions[scene] - anchor[:, None, :]) ** 2).sum(-1).masked_fill(~mask[scene], float("inf"))
+        k = min(self.neighbours, m)
+        dist, idx = d2.topk(k, dim=1, largest=False)  # [U, K]
+        flat = scene[:, None] * m + idx  # rows of the batch's tokens, not a copy of them per example
+        rel = positions.reshape(b * m, 3)[flat] - anchor[:, None, :]
+        c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]
         local = torch.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
-        h = self.token(torch.cat([self.norm(feats), _offset_features(local)], -1))  # [E, K, H]
+        # The first layer on [features, offsets] is split: its features' part is computed once per
+        # token, not once per (example, neighbour).
+        first = self.token[0]
+        d = memory.shape[-1]
+        own = F.linear(self.norm(memory).reshape(b * m, d), first.weight[:, :d])
+        h = own[flat] + F.linear(_offset_features(local), first.weight[:, d:], first.bias)
+        h = self.token[1:](h)  # [U, K, H]
         real = torch.isfinite(dist)
-        e = torch.stack([self.queries[name] for name in self.names])[ex.command]  # [E, H]
-        hd = h.shape[-1] // self.n_heads
-        q = e.view(n, 1, self.n_heads, hd)
-        key = self.key(h).view(n, k, self.n_heads, hd)
-        w = ((q * key).sum(-1) / math.sqrt(hd)).masked_fill(~real[..., None], float("-inf")).softmax(1)
-        pooled = (w[..., None] * h.view(n, k, self.n_heads, hd)).sum(1).reshape(n, -1)
-        peak = h.masked_fill(~real[..., None], float("-inf")).amax(1)
-        joined = torch.cat([pooled, peak, e], -1)
+        u, hd = len(h), h.shape[-1] // self.n_heads
+        peak = h.amax(1) if bool(real.all()) else h.masked_fill(~real[..., None], float("-inf")).amax(1)
+        # Every query against every anchor's tokens ([U, Q, K, heads]: a few commands), then each
+        # example takes its own: no copy of the tokens per example.
+        key = self.key(h).view(u, k, self.n_heads, hd)
+        q = queries.view(len(queries), self.n_heads, hd)
+        w = torch.einsum("ukhd,qhd->uqkh", key, q) / math.sqrt(hd)
+        w = w.masked_fill(~real[:, None, :, None], float("-inf")).softmax(2)
+        pooled = torch.einsum("uqkh,ukhd->uqhd", w, h.view(u, k, self.n_heads, hd)).reshape(u, len(q), -1)
+        at = torch.arange(n) if inv is None else inv
+        return torch.cat([pooled[at, which], peak[at], queries[which]], -1)
+
+    def _heads(
+        self, joined: torch.Tensor, ex: RefineExamples, heads: nn.ModuleDict, flag: str, width: int
+    ) -> torch.Tensor:
+        """Each example through its command's head (``heads`` by name), marking in training the
+        heads that ran (buffers ``flag + command``)."""
+        out = joined.new_zeros((len(ex), width))
         training = self.training and torch.is_grad_enabled()
         for i in ex.command.unique().tolist():
             if training:
-                getattr(self, f"trained_{self.names[i]}").fill_(1.0)
+                getattr(self, f"{flag}{self.names[i]}").fill_(1.0)
             rows = ex.command == i
-            y = self.heads[self.names[i]](joined[rows])
-            out = _put(out, rows, y)
+            out = _put(out, rows, heads[self.names[i]](joined[rows]))
         if training:
             # DistributedDataParallel needs a gradient for every parameter at every step: the heads
             # of commands this batch lacks get zeros (in one process too, so that both train alike).
             out = out + 0.0 * sum(p.sum() for p in self.parameters())
         return out
 
+    def forward(
+        self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
+    ) -> torch.Tensor:
+        if len(ex) == 0:
+            return memory.new_zeros((0, self.n_out))
+        queries = torch.stack([self.queries[name] for name in self.names])  # [Q, H]
+        joined = self._read(memory, mask, positions, ex, queries, ex.command)
+        return self._heads(joined, ex, self.heads, "trained_", self.n_out)
+
+    def find(
+        self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
+    ) -> torch.Tensor:
+        """The finder on anchors along walls (``neural.find.find_examples``): [E, 3], the logit that
+        an entity of the example's command is centred within :data:`~neural.find.RADIUS` along the
+        wall, and its centre's offset along the wall and up (m)."""
+        if len(ex) == 0:
+            return memory.new_zeros((0, 3))
+        which = torch.tensor([self.finding.index(n) if n in self.finding else -1 for n in self.names])[ex.command]
+        if bool((which < 0).any()):
+            missing = sorted({self.names[i] for i in ex.command[which < 0].tolist()})
+            raise ValueError(f"the finder does not search for {', '.join(missing)} (it finds {self.finding})")
+        queries = torch.stack([self.find_queries[c] for c in self.finding])
+        return self._heads(self._read(memory, mask, positions, ex, queries, which), ex, self.finders, "found_", 3)
+
     def loss(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
         """Smooth-L1 (β = 2 cm, metres) of each example's real outputs, averaged over its outputs and
         summed over the examples."""
         err = F.smooth_l1_loss(pred, ex.target, beta=0.02, reduction="none") * ex.valid
         return (err.sum(1) / ex.valid.sum(1).clamp(min=1)).sum()
+
+    def find_loss(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
+        """The finder's loss summed over its examples: the presence's binary cross-entropy, plus the
+        smooth-L1 (β = 2 cm) of the centre's offsets where an entity is present."""
+        bce = F.binary_cross_entropy_with_logits(pred[:, 0], ex.target[:, 0], reduction="sum")
+        err = F.smooth_l1_loss(pred[:, 1:], ex.target[:, 1:], beta=0.02, reduction="none") * ex.valid[:, 1:]
+        return bce + err.sum() / 2
 
     def complete_state(self, state: dict[str, torch.Tensor], prefix: str = "refiner.") -> dict[str, torch.Tensor]:
         """``state`` with this refiner's rows for commands it lacks (a language with a new command,
@@ -408,18 +499,20 @@ class Refiner(nn.Module):
         out = dict(state)
         own = self.state_dict()
         olds = [v for k, v in state.items() if k.startswith(prefix + "queries.")]
+        flags = {"heads.": "trained_", "queries.": "trained_", "finders.": "found_", "find_queries.": "found_"}
         for k, v in own.items():
             key = prefix + k
             if key in out and out[key].shape == v.shape:
                 continue
             if k.startswith("queries.") and olds:
                 out[key] = torch.stack(olds).mean(0)
-            elif k.startswith("trained_"):
+            elif k.startswith(("trained_", "found_")):
                 out[key] = torch.zeros(())
             else:
                 out[key] = v.detach().clone()
-                if k.startswith(("heads.", "queries.")):  # a fresh head has not trained
-                    out[prefix + "trained_" + k.split(".")[1]] = torch.zeros(())
+                flag = next((f for head, f in flags.items() if k.startswith(head)), None)
+                if flag is not None:  # a fresh head has not trained
+                    out[prefix + flag + k.split(".")[1]] = torch.zeros(())
         return out
 
 

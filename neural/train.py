@@ -52,6 +52,7 @@ from sslang.tokenizer import Tokenizer
 from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .decoder import value_table
+from .find import find_errors, find_scenes
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
 from .refine import RefineExamples, refinables, refine_errors, refine_scenes
 
@@ -81,8 +82,8 @@ class Recipe:
         default="",
         metadata={
             "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
-            "recipe's [model] may only switch on value_features or position_moments, add a refiner "
-            "(refiner), add decoder layers (n_layers) or change dropout."
+            "recipe's [model] may only switch on value_features, position_moments or finder, add a "
+            "refiner (refiner), add decoder layers (n_layers) or change dropout."
         },
     )
     steps: int = field(default=3000, metadata={"help": "Optimizer steps."})
@@ -484,12 +485,15 @@ def validate(
     total, count = 0.0, 0
     errors, error_slots, error_values = [], [], []
     refined: list[tuple[torch.Tensor, RefineExamples]] = []
+    found: list[tuple[torch.Tensor, RefineExamples]] = []
     bs = max(1, recipe.batch_size)
     for a in range(0, len(dataset), bs):
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
-        logits, target, slots, valid, r = _next_tokens(model, b)
+        logits, target, slots, valid, r, f = _next_tokens(model, b)
         if r is not None:
             refined.append((r.cpu(), b.refine.to("cpu")))
+        if f is not None:
+            found.append((f.cpu(), b.find.to("cpu")))
         total += float(torch.nn.functional.cross_entropy(logits[valid].float(), target[valid], reduction="sum"))
         count += int(valid.sum())
         sel = valid & real.select(slots)
@@ -525,6 +529,10 @@ def validate(
         out["val_refine_error"] = refine_errors(
             torch.cat([r for r, _ in refined]), RefineExamples.concat([x for _, x in refined]), refinables(language)
         )
+    if found:
+        out["val_find"] = find_errors(
+            torch.cat([r for r, _ in found]), RefineExamples.concat([x for _, x in found]), refinables(language)
+        )
     k = min(recipe.val_scenes, len(dataset))
     if k:
         auto = build_automaton(language, dataset.profile)
@@ -537,6 +545,7 @@ def validate(
             dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins, encoded=encoded[:2])
             scenes = dec.scenes
             if model.refiner is not None:
+                scenes, _ = find_scenes(model.refiner, scenes, dec.entity_logprobs, language, *encoded, b.origins)
                 scenes = refine_scenes(model.refiner, scenes, language, *encoded, b.origins)
             for it, pred in zip(items, scenes, strict=True):
                 gt = tok.detokenize(it["tokens"].numpy(), it["origin"])
@@ -673,6 +682,7 @@ _GROWABLE: dict[str, tuple[Any, str]] = {
         "add a refiner (refiner > 0 where it was 0)",
     ),
     "refiner_neighbours": (lambda old, new: True, "change refiner_neighbours"),
+    "finder": (lambda old, new: new is True, "switch on finder"),
     "dropout": (lambda old, new: True, "change dropout"),
 }
 _GROWABLE_TEXT = "it may " + " or ".join(
@@ -770,6 +780,7 @@ def train(
     cache = recipe.cache_dir or None
     model, init_info = _build(recipe, language, d)
     refine = model.refiner is not None
+    finding = tuple(model.refiner.finding) if refine else ()
     if recipe.refiner_only:
         if not refine:
             raise SslangError("refiner_only trains the refiner, and this model has none: set [model] refiner = 128")
@@ -789,6 +800,7 @@ def train(
         min_seen=recipe.min_seen,
         workers=recipe.workers,
         refine=refine,
+        find=finding,
     )
     val_set = SceneDataset(
         val_folders,
@@ -799,6 +811,7 @@ def train(
         order=recipe.order,
         workers=recipe.workers,
         refine=refine,
+        find=finding,
     )
     if d.main:
         for name, why in train_set.skipped + val_set.skipped:
@@ -888,11 +901,22 @@ def train(
         with torch.autocast(d.device.type, dtype=torch.bfloat16, enabled=recipe.precision == "bf16"):
             # The refiner's term is its mean over every process's entities, scaled to the tokens (as
             # the objective is summed over tokens and divided by their global count below).
-            refine_scale = 0.0
-            if batch.refine is not None and not recipe.refiner_only:
-                counts = torch.tensor([float((batch.lengths - 1).sum()), float(len(batch.refine))], device=d.device)
+            # The finder's term is its mean over every process's anchors, scaled to the refiner's
+            # examples: each counts as much as the refiner's.
+            refine_scale, find_scale = 0.0, 0.0
+            if batch.refine is not None:
+                counts = torch.tensor(
+                    [
+                        float((batch.lengths - 1).sum()),
+                        float(len(batch.refine)),
+                        float(0 if batch.find is None else len(batch.find)),
+                    ],
+                    device=d.device,
+                )
                 counts = _all_sum(counts, d)
-                refine_scale = float(counts[0] / counts[1].clamp(min=1.0))
+                if not recipe.refiner_only:
+                    refine_scale = float(counts[0] / counts[1].clamp(min=1.0))
+                find_scale = float(counts[1] / counts[2].clamp(min=1.0))
             loss_sum, n_local, ce_sum = _loss_sum(
                 net,
                 batch,
@@ -900,6 +924,7 @@ def train(
                 recipe.distance_loss,
                 recipe.refine_weight * refine_scale,
                 only_refiner=recipe.refiner_only,
+                find_weight=find_scale,
             )
         n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
         (loss_sum * (d.world / n_global)).backward()
@@ -1056,20 +1081,25 @@ def _loss_sum(
     refine_weight: float = 1.0,
     *,
     only_refiner: bool = False,
+    find_weight: float = 1.0,
 ) -> tuple[torch.Tensor, int, torch.Tensor]:
     """The objective summed over the batch's next tokens (their cross-entropy, plus ``distance``
     times the expected distance of the real-valued ones, plus ``refine_weight`` times the refiner's
     loss summed over the batch's refiner examples, when it has them), the number of tokens, and the
     summed cross-entropy alone (detached, for the logs). ``only_refiner``: the refiner's loss summed
-    over its examples, and their number (the decoder does not run)."""
+    over its examples, and their number (the decoder does not run). With the finder's anchors
+    (``b.find``), its loss times ``find_weight`` is added to the refiner's."""
     import torch.nn.functional as F
 
     if only_refiner:
         ex = b.refine
-        _, pred = net(b.voxels, None, None, ex)
-        loss = _unwrap(net).refiner.loss(pred, ex)
+        out = net(b.voxels, None, None, ex, b.find)
+        refiner = _unwrap(net).refiner
+        loss = refiner.loss(out[1], ex)
+        if b.find is not None:
+            loss = loss + find_weight * refiner.find_loss(out[2], b.find)
         return loss, len(ex), loss.detach()
-    logits, target, slots, valid, refined = _next_tokens(net, b)
+    logits, target, slots, valid, refined, found = _next_tokens(net, b)
     ce = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
     loss = ce
     if distance > 0 and real is not None:
@@ -1077,7 +1107,11 @@ def _loss_sum(
         if sel.any():
             loss = ce + distance * real.expected_distance(logits[sel], target[sel], slots[sel]).sum()
     if refined is not None and len(b.refine):
-        loss = loss + refine_weight * _unwrap(net).refiner.loss(refined, b.refine)
+        refiner = _unwrap(net).refiner
+        term = refiner.loss(refined, b.refine)
+        if found is not None:
+            term = term + find_weight * refiner.find_loss(found, b.find)
+        loss = loss + refine_weight * term
     return loss, int(valid.sum()), ce.detach()
 
 
@@ -1088,17 +1122,20 @@ def _unwrap(net: torch.nn.Module) -> SceneScriptModel:
 
 def _next_tokens(
     net: torch.nn.Module, b: Batch
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """Teacher forcing on a batch: the [B, T-1, V] logits, the target tokens and their slots, the
-    mask of real (not padding) target positions, and the refiner's output for the batch's refiner
-    examples (None when it has none)."""
+    mask of real (not padding) target positions, and the refiner's and the finder's outputs for the
+    batch's examples (None when it has none)."""
     # Through DDP's forward, not model.loss.
-    if b.refine is not None:
+    refined = found = None
+    if b.find is not None:
+        logits, refined, found = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1], b.refine, b.find)
+    elif b.refine is not None:
         logits, refined = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1], b.refine)
     else:
-        logits, refined = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1]), None
+        logits = net(b.voxels, b.tokens[:, :-1], b.slots[:, :-1])
     target, valid = next_token_targets(b.tokens, b.lengths)
-    return logits, target, b.slots[:, 1:], valid, refined
+    return logits, target, b.slots[:, 1:], valid, refined, found
 
 
 def _check_replicas(model: torch.nn.Module, d: _Dist) -> None:

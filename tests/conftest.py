@@ -34,6 +34,17 @@ def full():
     return load_language(ALL_EXTENSIONS)
 
 
+@pytest.fixture(scope="module")
+def door_rooms(tmp_path_factory) -> Path:
+    """Four toy rooms with a door each, under ``data/`` (their cache goes in ``cache/``)."""
+    from sslang.neural.data import toy_room
+
+    root = tmp_path_factory.mktemp("rooms")
+    for i, (w, d) in enumerate([(3.0, 4.0), (5.0, 2.5), (6.0, 6.0), (2.0, 3.5)]):
+        toy_room(root / "data" / f"room{i}", w, d, door=True, seed=i)
+    return root
+
+
 def tiny_recipe(rooms: Path, out: Path, **kw):
     """A ``tiny`` training recipe on the toy rooms under ``rooms/data`` (cached in ``rooms/cache``):
     10 steps of 2 scenes, any yaw, no validation; ``kw`` overrides any key."""

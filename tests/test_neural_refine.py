@@ -134,11 +134,8 @@ def test_the_refiner_sees_the_scan_in_the_entitys_frame():
 
 
 @pytest.fixture(scope="module")
-def rooms(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("rooms")
-    for i, (w, d) in enumerate([(3.0, 4.0), (5.0, 2.5), (6.0, 6.0), (2.0, 3.5)]):
-        toy_room(root / "data" / f"room{i}", w, d, door=True, seed=i)
-    return root
+def rooms(door_rooms) -> Path:
+    return door_rooms
 
 
 def _recipe(rooms: Path, out: Path, **kw):

@@ -360,12 +360,12 @@ def test_a_fine_tune_can_add_decoder_layers_that_start_as_the_identity(rooms, tm
     assert ft.model.decoder.layers[2].cross_attn.out.weight.abs().sum() > 0  # the new layer trained
 
 
-@pytest.mark.parametrize("refiner", [False, True], ids=["model", "with-refiner"])
+@pytest.mark.parametrize("refiner", [False, True], ids=["model", "with-refiner-and-finder"])
 def test_ddp_two_processes_match_one(rooms, tmp_path, refiner):
     config = "tiny"
     if refiner:  # its heads for commands a batch lacks get no gradient, which DDP must not mind
         config = str(tmp_path / "refiner.toml")
-        Path(config).write_text('[model]\npreset = "tiny"\nrefiner = 32\nrefiner_neighbours = 8\n')
+        Path(config).write_text('[model]\npreset = "tiny"\nrefiner = 32\nrefiner_neighbours = 8\nfinder = true\n')
     common = ["--config", config, "--data", str(rooms / "data"), "--steps", "3", "--batch-size", "4"]
     common += ["--augment", "none", "--translate", "0", "--val-fraction", "0", "--ckpt-every", "3"]
     # Adam turns float-noise differences of near-zero gradients into steps of up to lr: keep lr moderate.
@@ -395,7 +395,7 @@ def test_ddp_two_processes_match_one(rooms, tmp_path, refiner):
         log_every=1,
     )
     if refiner:
-        one = dataclasses.replace(one, model_overrides={"refiner": 32, "refiner_neighbours": 8})
+        one = dataclasses.replace(one, model_overrides={"refiner": 32, "refiner_neighbours": 8, "finder": True})
     single = train(one, progress=False)
     assert single["step"] == 3
     a, b = _weights(tmp_path / "ddp" / "model.safetensors"), _weights(tmp_path / "one" / "model.safetensors")

@@ -282,6 +282,8 @@ def test_shipped_recipe_files_are_valid_recipes_of_the_shipped_model():
             "ase9",
             "ase10",
             "ase11",
+            "ase12",
+            "ase13",
             "small",
         )
     }

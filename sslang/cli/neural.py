@@ -149,4 +149,14 @@ def info_command(checkpoint: str, as_json: bool) -> None:
                     f"    {name:<22} {f['median']:.3f} m (uncorrected or the median: {f['constant']:.3f}; "
                     f"{f['values']} values)"
                 )
+        found = val.get("val_find") or {}
+        if found:
+            # On anchors along the true walls, drawn as in training (half of them at most positive).
+            lines.append("  finder       on anchors along the walls, drawn as in training:")
+            for name, f in found.items():
+                lines.append(
+                    f"    {name:<22} precision {f['precision']:.1%}, recall {f['recall']:.1%} "
+                    f"({f['positive']:.0%} positive of {f['anchors']}); centre along {f['along']:.3f} m "
+                    f"(the anchor's {f['along_anchor']:.3f}), up {f['up']:.3f} m (the anchor's {f['up_anchor']:.3f})"
+                )
     click.echo("\n".join(lines))

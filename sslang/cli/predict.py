@@ -383,6 +383,12 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
     help="Keep the decoder's own sizes and centres of openings and objects: skip the model's refiner "
     "(which reads them again from the scan around each one), where the model has one.",
 )
+@click.option(
+    "--no-find",
+    is_flag=True,
+    help="Write only the openings the decoder wrote: skip the model's finder (which searches along "
+    "each decoded wall for the doors and windows the decoder missed), where the model has one.",
+)
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary.")
 @ext_option
@@ -402,6 +408,7 @@ def predict_command(
     int8: bool,
     draft: int,
     no_refine: bool,
+    no_find: bool,
     force: bool,
     quiet: bool,
     exts: tuple[str, ...],
@@ -416,6 +423,10 @@ def predict_command(
     With a model that has a refiner (the shipped one does), each opening's
     and box's centre and sizes and each wall endpoint are then read again
     from the scan around them (--no-refine keeps the decoder's values).
+    With a model that has a finder (the shipped one does), each decoded wall
+    is first searched for the doors and windows the decoder missed, and those
+    found are added (their '# logp=' is the log of the finder's probability;
+    --no-find turns it off).
 
     \b
     Examples:
@@ -474,7 +485,9 @@ def predict_command(
                 )
         else:
             selected = _installed_language(meta)
-        predictor = Predictor.from_checkpoint(ckpt, language=selected, device=device, int8=int8, refine=not no_refine)
+        predictor = Predictor.from_checkpoint(
+            ckpt, language=selected, device=device, int8=int8, refine=not no_refine, find=not no_find
+        )
     except (SslangError, OSError) as e:
         fail(str(e))
     lang = predictor.language
@@ -483,6 +496,8 @@ def predict_command(
     reach = coordinate_reach(lang, predictor.profile)
     step = predictor.info.get("step", "?")
     how = _describe(sampling, samples, beam, seed) + (", int8 decoder" if int8 else "")
+    if predictor.find:
+        how += ", openings found"
     if predictor.refine:
         how += ", refined"
     header = [f"predicted by sslang predict: {ckpt.name} (step {step}), {how}"]
