@@ -49,7 +49,7 @@ from .checkpoint import load_checkpoint
 from .find import find_scenes
 from .model import DRAFT, SceneScriptModel, VoxelBatch
 from .quantize import quantize_int8
-from .refine import refine_scenes
+from .refine import refine_scenes, rehost
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
 
@@ -256,6 +256,7 @@ class Predictor:
         scenes, logprobs = list(scenes), list(logprobs)
         if not self.refine or encoded is None:
             return scenes, logprobs
+        scenes = [rehost(s, self.language, k) for s, k in zip(scenes, keep, strict=True)]
         if self.find:
             scenes, logprobs = find_scenes(self.model.refiner, scenes, logprobs, self.language, *encoded, origins, keep)
         return refine_scenes(self.model.refiner, scenes, self.language, *encoded, origins, keep), logprobs

@@ -65,6 +65,7 @@ __all__ = [
     "refine_errors",
     "refine_scene",
     "refine_scenes",
+    "rehost",
 ]
 
 #: Standard deviation (m) of the training draws of an entity's point, along / across / up its frame:
@@ -561,6 +562,62 @@ def refine_scene(
             for i, key in enumerate(r.sizes):
                 t = e.decl.params[e.decl.index(key)].type
                 changes[key] = max(_clamped(float(p[j, 3 + i]), t), min(10.0**-_DIGITS, t.max))
+            entities[k] = e.replace(**changes)
+    return scene.replace(entities)
+
+
+def _plan_distance(c: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance in plan from point ``c`` to the segment from ``a`` to ``b`` (their x and y)."""
+    d = b[:2] - a[:2]
+    t = float(np.clip((c[:2] - a[:2]) @ d / max(float(d @ d), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(c[:2] - a[:2] - t * d))
+
+
+def rehost(scene: Scene, language: Language, keep: int = 0) -> Scene:
+    """``scene`` with each entity whose frame is its host (a door's ``wall0_id``: see
+    :func:`refinables`) attached to the nearest entity of its host's command, in plan, where the one
+    it names is farther by more than 1 cm (or missing). The decoder names a wall far from the
+    opening for one opening in ten; its frame, its cut and its score all follow that wall. A
+    second reference to the new host (``wall1_id``) takes the old one. The first ``keep`` entities
+    (a given prefix) stay as they are.
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> s = lang.read("make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, "
+    ...               "thickness=0.0\\nmake_wall, id=1, a_x=4.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=3.0, b_z=0.0, "
+    ...               "height=2.5, thickness=0.0\\nmake_door, id=1000, wall0_id=1, wall1_id=-1, position_x=1.0, "
+    ...               "position_y=0.0, position_z=1.0, width=0.9, height=2.0")
+    >>> rehost(s, lang)[2]["wall0_id"]
+    0
+    """
+    table = {r.command: r for r in refinables(language) if r.host is not None and not r.segment}
+    if not any(e.command in table for e in scene):
+        return scene
+    entities = list(scene)
+    for k, e in enumerate(entities):
+        r = table.get(e.command)
+        if r is None or k < keep:
+            continue
+        key, command = r.host
+        c = np.array([float(e[x]) for x in r.points[0]])
+        hosts = []
+        for w in entities:
+            if w.command == command:
+                (a, b) = list(_points(w.decl).values())[:2]
+                pa = np.array([float(w[a[x]]) for x in _AXES])
+                pb = np.array([float(w[b[x]]) for x in _AXES])
+                hosts.append((w.id, _plan_distance(c, pa, pb)))
+        if not hosts:
+            continue
+        named = next((d for i, d in hosts if i == e[key]), math.inf)
+        best, dist = min(hosts, key=lambda h: h[1])
+        if dist < named - 0.01:
+            changes = {key: best}
+            # A second reference to the new host (a door's wall1_id, the partition's other side)
+            # takes the old one: the opening keeps naming both walls.
+            for q in e.decl.params:
+                if q.key != key and isinstance(q.type, Ref) and q.type.command == command and e[q.key] == best:
+                    changes[q.key] = e[key]
             entities[k] = e.replace(**changes)
     return scene.replace(entities)
 

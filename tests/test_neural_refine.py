@@ -94,6 +94,22 @@ def test_the_targets_undo_the_training_draws():
     assert ex.valid.sum(1).tolist() == [3, 3, 3, 5, 5, 6]
 
 
+def test_openings_are_attached_to_their_nearest_wall():
+    lang = load_language()
+    scene = lang.read(SCENE)
+    assert R.rehost(scene, lang) == scene  # each opening names its nearest wall already
+    # The door stands on wall 0 (x = 1) but names wall 1 (y = 1, 2 m off): it moves to wall 0; the
+    # box has no host; a given prefix stays as it is.
+    wrong = lang.read(SCENE.replace("make_door, id=1000, wall0_id=0", "make_door, id=1000, wall0_id=1"))
+    fixed = R.rehost(wrong, lang)
+    assert fixed[2]["wall0_id"] == 0 and list(fixed)[3:] == list(wrong)[3:]
+    assert R.rehost(wrong, lang, keep=3)[2]["wall0_id"] == 1
+    # Through a partition: naming the far wall first and the near one second, the two swap.
+    pair = lang.read(SCENE.replace("wall0_id=0, wall1_id=-1, position_x=1.0", "wall0_id=1, wall1_id=0, position_x=1.0"))
+    door = R.rehost(pair, lang)[2]
+    assert (door["wall0_id"], door["wall1_id"]) == (0, 1)
+
+
 def _moved(scene, lang, ex, origin):
     """``scene`` with every refined point where the draws put it (what a decoder might write)."""
     table = R.refinables(lang)
