@@ -258,7 +258,9 @@ def find_scenes(
     opening is added at a peak along a wall at or above ``threshold`` with no opening (decoded,
     given, or found) of a findable command within :data:`SEPARATION`. With ``drop`` > 0, a decoded
     opening goes where the finder's probability along its wall within :data:`RADIUS` of it stays
-    below ``drop``. The first ``keep[i]`` entities of scene ``i`` (a given prefix) stay, first."""
+    below ``drop`` (or where it stands more than :data:`ACROSS` off its wall), and of two decoded
+    openings of a command within :data:`SEPARATION`, the one with the lower probability goes. The
+    first ``keep[i]`` entities of scene ``i`` (a given prefix) stay, first."""
     table = refinables(language)
     want = [r.command for r in findables(language) if refiner.is_found(r.command) and refiner.is_trained(r.command)]
     if not want:
@@ -285,13 +287,28 @@ def find_scenes(
             along_walls[key] = (xy, np.array([math.cos(theta), math.sin(theta)]), _sigmoid(p[rows, 0]), rows)
         entities, lps = list(walls), list(np.asarray(logprobs[i], dtype=np.float64))
         if drop > 0:
-            kept = [
-                k
+            # Decoded openings the finder does not see go, and so do repeats: of two of a command
+            # within SEPARATION, the one the finder sees less.
+            support = {
+                k: _support(e, table[index[e.command]], walls, along_walls, index)
                 for k, e in enumerate(walls)
-                if k < first
-                or e.command not in want
-                or _support(e, table[index[e.command]], walls, along_walls, index) >= drop
-            ]
+                if k >= first and e.command in want
+            }
+            kept: list[int] = []
+            for k in sorted(range(len(walls)), key=lambda k: -support.get(k, 2.0)):
+                if k not in support:
+                    kept.append(k)
+                    continue
+                e = walls[k]
+                c = _centre(e, table[index[e.command]])
+                if support[k] < drop or any(
+                    walls[j].command == e.command
+                    and np.linalg.norm(_centre(walls[j], table[index[e.command]])[:2] - c[:2]) < SEPARATION
+                    for j in kept
+                ):
+                    continue
+                kept.append(k)
+            kept.sort()
             entities, lps = [walls[k] for k in kept], [lps[k] for k in kept]
         taken = [_centre(e, table[index[e.command]]) for e in entities if e.command in found_cmds]
         candidates = []
@@ -335,6 +352,9 @@ def _support(e: Entity, r: Refinable, walls: list[Entity], along_walls: dict, in
     if found is None:
         return 1.0
     xy, u, prob, _ = found
+    off = _centre(e, r)[:2] - xy[0]
+    if abs(off[0] * u[1] - off[1] * u[0]) > ACROSS:
+        return 0.0  # not on its wall (nor on any: it names the nearest one): the finder sees none there
     near = np.abs((xy - _centre(e, r)[:2]) @ u) <= RADIUS
     return float(prob[near].max()) if near.any() else 1.0
 

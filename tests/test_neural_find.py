@@ -163,6 +163,15 @@ def test_the_finder_adds_what_the_decoder_missed_where_nothing_stands():
     ref.find = lambda *a: torch.maximum(both(*a), seen(*a))
     [same], _ = F.find_scenes(ref, [decoded], lps, lang, memory, mask, centres, [origin], drop=0.5)
     assert [e.command for e in same].count("make_door") == 1
+    # A repeat of a decoded opening goes (the one the finder sees less), and so does one off every wall.
+    twice = lang.read(WALLS + DOOR + DOOR.replace("id=1000", "id=1001").replace("position_y=3.0", "position_y=3.2"))
+    ref.find = _peaks_at([(1.0, 3.0)], "make_door", lang, width=F.RADIUS)
+    [once], [lp] = F.find_scenes(ref, [twice], [np.zeros(4)], lang, memory, mask, centres, [origin], drop=0.5)
+    assert [e.id for e in once if e.command == "make_door"] == [1000] and len(lp) == 3
+    adrift = lang.read(WALLS + DOOR.replace("position_x=1.0", "position_x=2.0"))  # 1 m off wall 0
+    ref.find = _peaks_at([(1.0, 3.0)], "make_door", lang, width=F.RADIUS, logit=0.0)  # seen, not found
+    [gone], _ = F.find_scenes(ref, [adrift], [np.zeros(3)], lang, memory, mask, centres, [origin], drop=0.5)
+    assert [e.command for e in gone] == ["make_wall", "make_wall"]
     # ... and a given one stays whatever the finder says.
     ref.find = _peaks_at([], "make_door", lang)
     [given], _ = F.find_scenes(ref, [decoded], lps, lang, memory, mask, centres, [origin], keep=[3], drop=0.5)
