@@ -36,7 +36,7 @@ from sslang.language import Language
 from sslang.scene import Entity, Scene
 from sslang.values import Ident, Real, Ref
 
-from .refine import Refinable, RefineExamples, Refiner, _points, refinables
+from .refine import Refinable, RefineExamples, Refiner, refinables, refine_scenes, rehost, segment
 
 __all__ = [
     "ACROSS",
@@ -51,6 +51,7 @@ __all__ = [
     "find_examples",
     "find_scenes",
     "findables",
+    "finish_scenes",
 ]
 
 #: Anchors stand this far (m) above their wall's base: about the middle of a door or a window.
@@ -109,10 +110,8 @@ def _walls(scene: Scene, host: str, base: np.ndarray) -> list[tuple[int, np.ndar
     out = []
     for k, e in enumerate(scene):
         if e.command == host:
-            (a, b) = list(_points(e.decl).values())[:2]
-            pa = np.array([float(e[a[x]]) for x in "xyz"]) - base
-            pb = np.array([float(e[b[x]]) for x in "xyz"]) - base
-            out.append((k, pa, pb))
+            a, b = segment(e)
+            out.append((k, a - base, b - base))
     return out
 
 
@@ -151,10 +150,7 @@ def find_examples(
     want = [r for r in findables(language) if commands is None or r.command in commands]
     cmd, anchor, angle, target, valid, uses = [], [], [], [], [], []
     for r in want:
-        centres = (
-            np.array([[float(e[key]) for key in r.points[0]] for e in scene if e.command == r.command]).reshape(-1, 3)
-            - base
-        )
+        centres = np.array([r.point(e) for e in scene if e.command == r.command]).reshape(-1, 3) - base
         for k, a, b in _walls(scene, r.host[1], base):
             d = b[:2] - a[:2]
             length = float(np.hypot(*d))
@@ -216,7 +212,7 @@ def _peaks(prob: np.ndarray, threshold: float) -> list[int]:
 
 def _new_entity(language: Language, r: Refinable, scene: list[Entity], wall: Entity, centre: np.ndarray) -> Entity:
     """An entity of ``r.command`` on ``wall`` at ``centre`` (world): the next free id, sizes as the
-    scene's others of its command have them (median; else the middle of 0.5-2 m, in range), every
+    scene's others of its command have them (median; else 1 m, in range), every
     other parameter its default or "none". The refiner then writes its sizes."""
     decl = language.commands[r.command]
     same = [e for e in scene if e.command == r.command]
@@ -278,10 +274,11 @@ def find_scenes(
         base = np.asarray(origins[i], dtype=np.float64)
         first = 0 if keep is None else int(keep[i])
         # Per (command, wall): the anchors (world, plan), the wall's direction, the probabilities.
-        along_walls: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]] = {}
+        groups: dict[tuple[int, int], list[int]] = {}
         for j in range(len(ex)):
-            along_walls.setdefault((int(ex.command[j]), ex.uses[j][0][0]), (None, None, None, []))[3].append(j)
-        for key, (_, _, _, rows) in list(along_walls.items()):
+            groups.setdefault((int(ex.command[j]), ex.uses[j][0][0]), []).append(j)
+        along_walls: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]] = {}
+        for key, rows in groups.items():
             theta = float(ex.angle[rows[0]])
             xy = ex.anchor[rows, :2].double().numpy() + base[:2]
             along_walls[key] = (xy, np.array([math.cos(theta), math.sin(theta)]), _sigmoid(p[rows, 0]), rows)
@@ -300,17 +297,17 @@ def find_scenes(
                     kept.append(k)
                     continue
                 e = walls[k]
-                c = _centre(e, table[index[e.command]])
+                c = table[index[e.command]].point(e)
                 if support[k] < drop or any(
                     walls[j].command == e.command
-                    and np.linalg.norm(_centre(walls[j], table[index[e.command]])[:2] - c[:2]) < SEPARATION
+                    and np.linalg.norm(table[index[e.command]].point(walls[j])[:2] - c[:2]) < SEPARATION
                     for j in kept
                 ):
                     continue
                 kept.append(k)
             kept.sort()
             entities, lps = [walls[k] for k in kept], [lps[k] for k in kept]
-        taken = [_centre(e, table[index[e.command]]) for e in entities if e.command in found_cmds]
+        taken = [table[index[e.command]].point(e) for e in entities if e.command in found_cmds]
         candidates = []
         for key, (_, u, prob, rows) in along_walls.items():
             for q in _peaks(prob, threshold):
@@ -336,12 +333,32 @@ def find_scenes(
     return out_scenes, out_lps
 
 
+def finish_scenes(
+    refiner: Refiner,
+    scenes: Sequence[Scene],
+    logprobs: Sequence[np.ndarray],
+    language: Language,
+    memory: torch.Tensor,
+    mask: torch.Tensor,
+    centres: torch.Tensor,
+    origins: Sequence[Sequence[float]],
+    keep: Sequence[int] | None = None,
+    find: bool = True,
+) -> tuple[list[Scene], list[np.ndarray]]:
+    """What follows decoding, in order: each opening attached to its nearest wall (:func:`rehost`),
+    the finder (:func:`find_scenes`; ``find`` False skips it) and the refiner (:func:`refine_scenes`).
+    ``sslang predict`` and training's validation both run this; the first ``keep[i]`` entities of
+    scene ``i`` stay as given."""
+    keep = [0] * len(scenes) if keep is None else list(keep)
+    scenes = [rehost(s, language, k) for s, k in zip(scenes, keep, strict=True)]
+    logprobs = list(logprobs)
+    if find:
+        scenes, logprobs = find_scenes(refiner, scenes, logprobs, language, memory, mask, centres, origins, keep)
+    return refine_scenes(refiner, scenes, language, memory, mask, centres, origins, keep), logprobs
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
-
-
-def _centre(e: Entity, r: Refinable) -> np.ndarray:
-    return np.array([float(e[key]) for key in r.points[0]])
 
 
 def _support(e: Entity, r: Refinable, walls: list[Entity], along_walls: dict, index: dict[str, int]) -> float:
@@ -352,10 +369,11 @@ def _support(e: Entity, r: Refinable, walls: list[Entity], along_walls: dict, in
     if found is None:
         return 1.0
     xy, u, prob, _ = found
-    off = _centre(e, r)[:2] - xy[0]
+    c = r.point(e)[:2]
+    off = c - xy[0]
     if abs(off[0] * u[1] - off[1] * u[0]) > ACROSS:
         return 0.0  # not on its wall (nor on any: it names the nearest one): the finder sees none there
-    near = np.abs((xy - _centre(e, r)[:2]) @ u) <= RADIUS
+    near = np.abs((xy - c) @ u) <= RADIUS
     return float(prob[near].max()) if near.any() else 1.0
 
 

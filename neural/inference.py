@@ -46,10 +46,9 @@ from sslang.scene import Scene
 from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
-from .find import find_scenes
+from .find import finish_scenes
 from .model import DRAFT, SceneScriptModel, VoxelBatch
 from .quantize import quantize_int8
-from .refine import refine_scenes, rehost
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
 
@@ -253,13 +252,9 @@ class Predictor:
         """Decoded scenes (and their entities' log-probabilities) → with the openings the finder
         adds, then refined; as they are without a refiner. ``encoded``: the encoder's (memory, mask,
         centres) of the scenes; ``keep``: each scene's prefix entities, which stay as given."""
-        scenes, logprobs = list(scenes), list(logprobs)
         if not self.refine or encoded is None:
-            return scenes, logprobs
-        scenes = [rehost(s, self.language, k) for s, k in zip(scenes, keep, strict=True)]
-        if self.find:
-            scenes, logprobs = find_scenes(self.model.refiner, scenes, logprobs, self.language, *encoded, origins, keep)
-        return refine_scenes(self.model.refiner, scenes, self.language, *encoded, origins, keep), logprobs
+            return list(scenes), list(logprobs)
+        return finish_scenes(self.model.refiner, scenes, logprobs, self.language, *encoded, origins, keep, self.find)
 
     @torch.no_grad()
     def predict_stream(

@@ -96,6 +96,10 @@ class Refinable:
         """Two points: its examples are its endpoints, not its entities."""
         return len(self.points) == 2
 
+    def point(self, entity: Entity) -> np.ndarray:
+        """The entity's (first) point, x, y and z."""
+        return np.array([float(entity[key]) for key in self.points[0]])
+
     @property
     def outputs(self) -> tuple[str, ...]:
         """What the refiner writes for it: the point's correction in the frame, then each size."""
@@ -110,6 +114,12 @@ def _points(decl) -> dict[str, dict[str, str]]:
         if isinstance(t, Real) and t.axis in _AXES and p.key.endswith(t.axis):
             groups.setdefault(p.key[: -len(t.axis)], {})[t.axis] = p.key
     return groups
+
+
+def segment(entity: Entity) -> tuple[np.ndarray, np.ndarray]:
+    """The first two points (x, y, z) of a command with two or more: a wall's ``a`` and ``b``."""
+    (a, b) = list(_points(entity.decl).values())[:2]
+    return (np.array([float(entity[a[x]]) for x in _AXES]), np.array([float(entity[b[x]]) for x in _AXES]))
 
 
 def refinables(language: Language) -> tuple[Refinable, ...]:
@@ -159,9 +169,8 @@ def _frame_angle(r: Refinable, entity: Entity, scene: Scene) -> float:
     if r.host is not None:
         host = scene.find(r.host[1], int(entity[r.host[0]]))
         if host is not None:
-            (a, b) = list(_points(host.decl).values())[:2]
-            dx = float(host[b["x"]]) - float(host[a["x"]])
-            dy = float(host[b["y"]]) - float(host[a["y"]])
+            a, b = segment(host)
+            dx, dy = b[0] - a[0], b[1] - a[1]
             if dx * dx + dy * dy > 1e-12:
                 return math.atan2(dy, dx)
     return 0.0
@@ -294,7 +303,7 @@ def examples_from_scene(
             for j, keys in enumerate(r.points):
                 corners.setdefault((i, tuple(float(e[key]) for key in keys)), []).append((k, j))
             continue
-        point = np.array([float(e[key]) for key in r.points[0]])
+        point = r.point(e)
         add(i, point, _frame_angle(r, e, scene), [float(e[key]) for key in r.sizes], jitter, [(k, 0)])
     openings = len(cmd)
     for (i, point), used in corners.items():
@@ -599,14 +608,11 @@ def rehost(scene: Scene, language: Language, keep: int = 0) -> Scene:
         if r is None or k < keep:
             continue
         key, command = r.host
-        c = np.array([float(e[x]) for x in r.points[0]])
+        c = r.point(e)
         hosts = []
         for w in entities:
             if w.command == command:
-                (a, b) = list(_points(w.decl).values())[:2]
-                pa = np.array([float(w[a[x]]) for x in _AXES])
-                pb = np.array([float(w[b[x]]) for x in _AXES])
-                hosts.append((w.id, _plan_distance(c, pa, pb)))
+                hosts.append((w.id, _plan_distance(c, *segment(w))))
         if not hosts:
             continue
         named = next((d for i, d in hosts if i == e[key]), math.inf)

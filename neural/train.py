@@ -52,9 +52,9 @@ from sslang.tokenizer import Tokenizer
 from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .decoder import value_table
-from .find import find_errors, find_scenes
+from .find import find_errors, finish_scenes
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
-from .refine import RefineExamples, refinables, refine_errors, refine_scenes, rehost
+from .refine import RefineExamples, refinables, refine_errors
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
 
@@ -545,9 +545,7 @@ def validate(
             dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins, encoded=encoded[:2])
             scenes = dec.scenes
             if model.refiner is not None:
-                scenes = [rehost(s, language) for s in scenes]
-                scenes, _ = find_scenes(model.refiner, scenes, dec.entity_logprobs, language, *encoded, b.origins)
-                scenes = refine_scenes(model.refiner, scenes, language, *encoded, b.origins)
+                scenes, _ = finish_scenes(model.refiner, scenes, dec.entity_logprobs, language, *encoded, b.origins)
             for it, pred in zip(items, scenes, strict=True):
                 gt = tok.detokenize(it["tokens"].numpy(), it["origin"])
                 results.append(evaluate_scene(pred, gt, it["name"], pred_confidences=[None] * len(pred)))
