@@ -57,7 +57,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     from sslang.cli.predict import Source, coordinate_reach, load_cloud, scene_text
     from sslang.decoding import GREEDY, decode
     from sslang.neural.inference import Predictor, voxel_batch
-    from sslang.neural.model import DRAFT
+    from sslang.neural.model import DRAFT, voxel_positions
 
     # one thread unless OMP_NUM_THREADS says otherwise: on a shared 2-core machine two threads spin
     threads = int(os.environ.get("OMP_NUM_THREADS", "1"))
@@ -141,16 +141,19 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         pts, _ = load_cloud(Source(folders[0].name, folders[0], "folder"), reach)
         [p] = pred.predict([pts], sampling=GREEDY, max_tokens=cap, batch_size=1)
         v = pred.voxelize(pts)
-        encoded = model.encode(voxel_batch([v]), centres=True)
+        one = voxel_batch([v])
+        encoded = model.encode(one, centres=True)
         t0 = time.perf_counter()
         reps = 20
         for _ in range(reps):
-            refine_scenes(model.refiner, [p.scene], lang, *encoded, [v.origin])
+            refine_scenes(model.refiner, [p.scene], lang, *encoded, [v.origin], voxels=voxel_positions(one))
         tr = (time.perf_counter() - t0) / reps
+        viewed = ", with its view" if model.refiner.viewing else ""
         rows.append(
             {
                 "benchmark": "refiner, batch 1",
-                "metric": f"s a scene (its openings and objects read again; {tr / mo:.1%} of predict end to end)",
+                "metric": f"s a scene (its openings and objects read again{viewed}; "
+                f"{tr / mo:.1%} of predict end to end)",
                 "value": tr,
                 "unit": "s",
                 "baseline": f"predict end to end: {mo:.3g} s",

@@ -344,17 +344,18 @@ def finish_scenes(
     origins: Sequence[Sequence[float]],
     keep: Sequence[int] | None = None,
     find: bool = True,
+    voxels: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[list[Scene], list[np.ndarray]]:
     """What follows decoding, in order: each opening attached to its nearest wall (:func:`rehost`),
     the finder (:func:`find_scenes`; ``find`` False skips it) and the refiner (:func:`refine_scenes`).
     ``sslang predict`` and training's validation both run this; the first ``keep[i]`` entities of
-    scene ``i`` stay as given."""
+    scene ``i`` stay as given; ``voxels`` (``model.voxel_positions``) for the refiner's view."""
     keep = [0] * len(scenes) if keep is None else list(keep)
     scenes = [rehost(s, language, k) for s, k in zip(scenes, keep, strict=True)]
     logprobs = list(logprobs)
     if find:
         scenes, logprobs = find_scenes(refiner, scenes, logprobs, language, memory, mask, centres, origins, keep)
-    return refine_scenes(refiner, scenes, language, memory, mask, centres, origins, keep), logprobs
+    return refine_scenes(refiner, scenes, language, memory, mask, centres, origins, keep, voxels), logprobs
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:

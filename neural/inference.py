@@ -47,7 +47,7 @@ from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
 from .find import finish_scenes
-from .model import DRAFT, SceneScriptModel, VoxelBatch
+from .model import DRAFT, SceneScriptModel, VoxelBatch, voxel_positions
 from .quantize import quantize_int8
 
 __all__ = ["Prediction", "Predictor", "voxel_batch"]
@@ -222,7 +222,7 @@ class Predictor:
                     draft=draft,
                 )
                 scenes, logprobs = self._finish(
-                    dec.scenes, dec.entity_logprobs, encoded, [v.origin for v in voxels], dec.prefix_entities
+                    dec.scenes, dec.entity_logprobs, encoded, [v.origin for v in voxels], dec.prefix_entities, batch
                 )
                 for i, v in enumerate(voxels):
                     lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
@@ -248,13 +248,25 @@ class Predictor:
         encoded: tuple[torch.Tensor, ...] | None,
         origins: Sequence[np.ndarray],
         keep: Sequence[int],
+        voxels: VoxelBatch | None,
     ) -> tuple[list[Scene], list[np.ndarray]]:
         """Decoded scenes (and their entities' log-probabilities) → with the openings the finder
         adds, then refined; as they are without a refiner. ``encoded``: the encoder's (memory, mask,
-        centres) of the scenes; ``keep``: each scene's prefix entities, which stay as given."""
+        centres) of the scenes; ``keep``: each scene's prefix entities, which stay as given;
+        ``voxels``: the scenes' (the refiner's view reads them)."""
         if not self.refine or encoded is None:
             return list(scenes), list(logprobs)
-        return finish_scenes(self.model.refiner, scenes, logprobs, self.language, *encoded, origins, keep, self.find)
+        return finish_scenes(
+            self.model.refiner,
+            scenes,
+            logprobs,
+            self.language,
+            *encoded,
+            origins,
+            keep,
+            self.find,
+            voxel_positions(voxels),
+        )
 
     @torch.no_grad()
     def predict_stream(
@@ -300,6 +312,7 @@ class Predictor:
         cap = self.model.config.max_length if max_tokens is None else max_tokens
         cap = min(int(cap), self.model.config.max_length, self.automaton.max_length)
         voxels: dict[int, Voxels] = {}  # of the scenes in flight only: a long stream holds no more
+        batches: dict[int, VoxelBatch] = {}  # the same, batched, for the refiner's view
         encodings: dict[int, tuple[torch.Tensor, ...]] = {}  # the same, for the refiner
 
         def stream() -> Iterator[StreamItem]:
@@ -308,6 +321,7 @@ class Predictor:
                 v = voxels[k] = self.voxelize(points)
                 payload: Any = voxel_batch([v]).to(self.device)
                 if self.refine:  # encoded here, once, for the row and for the refiner
+                    batches[k] = payload
                     encodings[k] = self.model.encode(payload, centres=True)
                     payload = encodings[k][:2]
                 yield StreamItem(
@@ -323,8 +337,9 @@ class Predictor:
         ):
             v = voxels.pop(k)
             encoded = encodings.pop(k, None)
+            one = batches.pop(k, None)
             [scene], [logprobs] = self._finish(
-                dec.scenes, dec.entity_logprobs, encoded, [v.origin], dec.prefix_entities
+                dec.scenes, dec.entity_logprobs, encoded, [v.origin], dec.prefix_entities, one
             )
             yield (
                 k,

@@ -37,6 +37,7 @@ from .decoder import Decoder, KVCache, value_table
 from .encoder import VoxelEncoder
 from .find import findables
 from .refine import Refinable, RefineExamples, Refiner, refinables
+from .view import viewables
 
 if TYPE_CHECKING:
     from sslang.language import Language
@@ -86,6 +87,10 @@ class ModelConfig:
     #: the refiner also searches along the decoded walls for the openings the decoder missed
     #: (``neural.find``); needs a refiner
     finder: bool = False
+    #: the refiner also reads a picture of the scan around each opening (on its wall) and each wall
+    #: end (from above) (``neural.view``): the 5 cm voxels where the 80 cm tokens blur an opening's
+    #: edges and a wall's corners; needs a refiner
+    view: bool = False
 
     def __post_init__(self) -> None:
         # A recipe's [model] table is TOML: "yes" for a switch or 0.5 for a width would otherwise
@@ -101,6 +106,8 @@ class ModelConfig:
             raise ValueError(f"refiner_neighbours must be at least 1 (got {self.refiner_neighbours})")
         if self.finder and not self.refiner:
             raise ValueError("finder needs a refiner (refiner > 0): it reads the tokens as the refiner does")
+        if self.view and not self.refiner:
+            raise ValueError("view needs a refiner (refiner > 0): its heads add to the refiner's")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be a multiple of n_heads {self.n_heads}")
         if any(c % self.groups for c in self.enc_channels) or (2 * self.enc_channels[-1]) % self.groups:
@@ -177,6 +184,12 @@ class VoxelBatch:
         return VoxelBatch(self.coords.to(device), self.features.to(device), self.batch_size)
 
 
+def voxel_positions(voxels: VoxelBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The voxels' positions [N, 3] (their points' mean, m, the model's frame) and scenes [N], as
+    the refiner's view reads them."""
+    return voxels.features[:, :3].float(), voxels.coords[:, 0]
+
+
 class SceneScriptModel(nn.Module):
     """Encoder + decoder. ``forward`` is teacher forcing; ``generate`` is constrained decoding.
     ``values``: the tokenizer's value table, needed when ``config.value_features``; ``refine``: the
@@ -225,7 +238,14 @@ class SceneScriptModel(nn.Module):
             position_moments=c.position_moments,
         )
         self.refiner = (
-            Refiner(c.d_model, refine, c.refiner, c.refiner_neighbours, find=find if c.finder else ())
+            Refiner(
+                c.d_model,
+                refine,
+                c.refiner,
+                c.refiner_neighbours,
+                find=find if c.finder else (),
+                view=viewables(refine) if c.view else None,
+            )
             if c.refiner
             else None
         )
@@ -271,9 +291,10 @@ class SceneScriptModel(nn.Module):
             raise ValueError("this model has no refiner ([model] refiner = 0)")
         memory, mask, centres = self.encode(voxels, centres=True)
         logits = None if tokens is None else self.decoder(tokens, slots, memory, mask)
+        refined = self.refiner(memory, mask, centres, refine, voxel_positions(voxels))
         if find is None:
-            return logits, self.refiner(memory, mask, centres, refine)
-        return logits, self.refiner(memory, mask, centres, refine), self.refiner.find(memory, mask, centres, find)
+            return logits, refined
+        return logits, refined, self.refiner.find(memory, mask, centres, find)
 
     def loss(
         self, voxels: VoxelBatch, tokens: torch.Tensor, slots: torch.Tensor, lengths: torch.Tensor

@@ -22,7 +22,9 @@ Which commands it refines, and in which frame, follows from the declarations alo
   ``size_x`` and ``size_y`` with no yaw).
 
 A command with more points (a Bezier wall: its control points need not lie on the scan) is not
-refined; nor is a one-point command with no size.
+refined; nor is a one-point command with no size. With a view (``[model] view``, :mod:`neural.view`),
+a door or window (on its wall) and a wall's end (from above) are also read from a picture of the
+scan's 5 cm voxels around them, by a head per command whose correction adds to the refiner's.
 
 Training (``sslang train`` with ``[model] refiner = H``; ``refiner_only = true`` to train it alone
 on a frozen model) draws each true point off by a random offset in its frame (about the decoder's
@@ -41,7 +43,7 @@ make_bbox ('position_x', 'position_y', 'position_z') ('scale_x', 'scale_y', 'sca
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +55,11 @@ from sslang.language import Language
 from sslang.scene import Entity, Scene
 from sslang.transform import YAW_TYPE, command_transform
 from sslang.values import Real, Ref
+
+from .view import ELEVATION, PLAN, Picture, WallView, rasterise
+
+#: The view's networks (``neural.view``), by attribute name, and the picture each reads.
+_VIEWS = {"view": ELEVATION, "plan": PLAN}
 
 __all__ = [
     "CORNER_JITTER",
@@ -332,7 +339,9 @@ class Refiner(nn.Module):
     Each command has its own query and output head, named by the command (``heads.make_door``), so
     a checkpoint loads into a language with more commands by name (:meth:`complete_state`). With
     ``find`` (command names), :meth:`find` reads anchors along walls with a query and head of its
-    own per command (``finders.make_door``: see :mod:`neural.find`).
+    own per command (``finders.make_door``: see :mod:`neural.find`). With ``view`` (command → picture,
+    :func:`neural.view.viewables`), ``forward`` given the batch's voxels also reads each served
+    example's picture (``view_heads.make_door``, added to the head's output).
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -349,6 +358,7 @@ class Refiner(nn.Module):
         neighbours: int = 48,
         heads: int = 4,
         find: Sequence[str] = (),
+        view: Mapping[str, Picture] | None = None,
     ):
         super().__init__()
         if hidden % heads:
@@ -384,10 +394,36 @@ class Refiner(nn.Module):
         )
         for c in self.finding:
             self.register_buffer(f"found_{c}", torch.zeros(()))
+        # The view (``neural.view``): per command it serves, a head reading a picture of the scan
+        # around the entity (``view``: an opening's wall; ``plan``: a wall's end from above) beside
+        # the pooled tokens, whose output is added to the head's. Its last layer starts at zero, so
+        # that switching the view on leaves a trained refiner's output as it was.
+        self.viewing = dict(view or {})
+        sizes = {r.command: len(r.sizes) for r in commands}
+        for name, picture in _VIEWS.items():
+            if picture in self.viewing.values():
+                setattr(self, name, WallView(hidden, picture))
+        if self.viewing:
+            self.view_heads = nn.ModuleDict(
+                {
+                    c: nn.Sequential(nn.Linear(4 * hidden, hidden), nn.GELU(), nn.Linear(hidden, 3 + sizes[c]))
+                    for c in self.viewing
+                }
+            )
+            for head in self.view_heads.values():
+                nn.init.zeros_(head[-1].weight)
+                nn.init.zeros_(head[-1].bias)
+        for c in self.viewing:
+            self.register_buffer(f"viewed_{c}", torch.zeros(()))
 
     def is_trained(self, command: str) -> bool:
         """Whether ``command``'s head has been through training (see :meth:`forward`)."""
         flag = getattr(self, f"trained_{command}", None)
+        return flag is not None and bool(flag > 0)
+
+    def is_viewed(self, command: str) -> bool:
+        """Whether the view's head for ``command`` has been through training (see :meth:`forward`)."""
+        flag = getattr(self, f"viewed_{command}", None)
         return flag is not None and bool(flag > 0)
 
     def is_found(self, command: str) -> bool:
@@ -465,13 +501,37 @@ class Refiner(nn.Module):
         return out
 
     def forward(
-        self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
+        self,
+        memory: torch.Tensor,
+        mask: torch.Tensor,
+        positions: torch.Tensor,
+        ex: RefineExamples,
+        voxels: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
+        """With ``voxels`` (the batch's voxel positions [N, 3], m, the model's frame, and their scenes
+        [N]) and a view, the examples of the commands it serves also read their picture."""
         if len(ex) == 0:
             return memory.new_zeros((0, self.n_out))
         queries = torch.stack([self.queries[name] for name in self.names])  # [Q, H]
         joined = self._read(memory, mask, positions, ex, queries, ex.command)
-        return self._heads(joined, ex, self.heads, "trained_", self.n_out)
+        out = self._heads(joined, ex, self.heads, "trained_", self.n_out)
+        if not self.viewing or voxels is None:
+            return out
+        training = self.training and torch.is_grad_enabled()
+        for name, picture in _VIEWS.items():
+            served = [
+                i
+                for i, n in enumerate(self.names)
+                if self.viewing.get(n) == picture and (training or self.is_viewed(n))
+            ]
+            rows = torch.isin(ex.command, torch.tensor(served, dtype=ex.command.dtype, device=ex.command.device))
+            if not bool(rows.any()):
+                continue
+            sub = ex.select(rows.nonzero()[:, 0].tolist())
+            seen = getattr(self, name)(rasterise(voxels[0], voxels[1], sub.scene, sub.anchor, sub.angle, picture))
+            more = self._heads(torch.cat([joined[rows], seen], 1), sub, self.view_heads, "viewed_", self.n_out)
+            out = out + _put(torch.zeros_like(out), rows, more)
+        return out
 
     def find(
         self, memory: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, ex: RefineExamples
@@ -509,14 +569,20 @@ class Refiner(nn.Module):
         out = dict(state)
         own = self.state_dict()
         olds = [v for k, v in state.items() if k.startswith(prefix + "queries.")]
-        flags = {"heads.": "trained_", "queries.": "trained_", "finders.": "found_", "find_queries.": "found_"}
+        flags = {
+            "heads.": "trained_",
+            "queries.": "trained_",
+            "finders.": "found_",
+            "find_queries.": "found_",
+            "view_heads.": "viewed_",
+        }
         for k, v in own.items():
             key = prefix + k
             if key in out and out[key].shape == v.shape:
                 continue
             if k.startswith("queries.") and olds:
                 out[key] = torch.stack(olds).mean(0)
-            elif k.startswith(("trained_", "found_")):
+            elif k.startswith(("trained_", "found_", "viewed_")):
                 out[key] = torch.zeros(())
             else:
                 out[key] = v.detach().clone()
@@ -638,11 +704,13 @@ def refine_scenes(
     centres: torch.Tensor,
     origins: Sequence[Sequence[float]],
     keep: Sequence[int] | None = None,
+    voxels: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> list[Scene]:
     """Decoded ``scenes`` (world coordinates; scene ``i`` read from row ``i`` of the encoder's
     ``memory``, ``mask`` and ``centres``, its frame starting at ``origins[i]``), refined. The first
     ``keep[i]`` entities of scene ``i`` (a given prefix: the user's own) stay as they are, and so do
-    the entities of a command whose head never trained (:meth:`Refiner.is_trained`)."""
+    the entities of a command whose head never trained (:meth:`Refiner.is_trained`). ``voxels``
+    (positions and scene rows, ``model.voxel_positions``): what the refiner's view reads."""
     parts = []
     ready = torch.tensor([refiner.is_trained(r.command) for r in refinables(language)], dtype=torch.bool)
     for i, scene in enumerate(scenes):
@@ -655,7 +723,7 @@ def refine_scenes(
             )
         parts.append(ex)
     batch = RefineExamples.concat(parts).to(memory.device)
-    pred = refiner(memory, mask, centres, batch).cpu()
+    pred = refiner(memory, mask, centres, batch, voxels).cpu()
     out, start = [], 0
     for scene, ex in zip(scenes, parts, strict=True):
         out.append(refine_scene(scene, language, pred[start : start + len(ex)], ex) if len(ex) else scene)

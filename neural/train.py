@@ -53,7 +53,7 @@ from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
 from .decoder import value_table
 from .find import find_errors, finish_scenes
-from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets
+from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets, voxel_positions
 from .refine import RefineExamples, refinables, refine_errors
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
@@ -82,7 +82,7 @@ class Recipe:
         default="",
         metadata={
             "help": "Start from this checkpoint (fine-tune; remapped by meaning). Its model config is kept: a "
-            "recipe's [model] may only switch on value_features, position_moments or finder, add a "
+            "recipe's [model] may only switch on value_features, position_moments, finder or view, add a "
             "refiner (refiner), add decoder layers (n_layers) or change dropout."
         },
     )
@@ -545,7 +545,15 @@ def validate(
             dec = model.generate(b.voxels, auto, max_length=cap, origins=b.origins, encoded=encoded[:2])
             scenes = dec.scenes
             if model.refiner is not None:
-                scenes, _ = finish_scenes(model.refiner, scenes, dec.entity_logprobs, language, *encoded, b.origins)
+                scenes, _ = finish_scenes(
+                    model.refiner,
+                    scenes,
+                    dec.entity_logprobs,
+                    language,
+                    *encoded,
+                    b.origins,
+                    voxels=voxel_positions(b.voxels),
+                )
             for it, pred in zip(items, scenes, strict=True):
                 gt = tok.detokenize(it["tokens"].numpy(), it["origin"])
                 results.append(evaluate_scene(pred, gt, it["name"], pred_confidences=[None] * len(pred)))
@@ -682,6 +690,7 @@ _GROWABLE: dict[str, tuple[Any, str]] = {
     ),
     "refiner_neighbours": (lambda old, new: True, "change refiner_neighbours"),
     "finder": (lambda old, new: new is True, "switch on finder"),
+    "view": (lambda old, new: new is True, "switch on view"),
     "dropout": (lambda old, new: True, "change dropout"),
 }
 _GROWABLE_TEXT = "it may " + " or ".join(

@@ -66,3 +66,27 @@ def tiny_recipe(rooms: Path, out: Path, **kw):
     }
     base.update(kw)
     return recipe_from("tiny", base)
+
+
+def fine_tune_switching_on(rooms: Path, tmp_path: Path, switch: dict, **kw):
+    """A ``tiny`` base with a refiner (6 steps on the toy rooms), then a fine-tune of the refiner
+    alone from it with ``switch`` added to its ``[model]`` (validated on the rooms at its end; ``kw``
+    overrides any key): (the base's checkpoint, the fine-tune's, the fine-tune's result)."""
+    from sslang.neural.checkpoint import load_checkpoint
+    from sslang.neural.train import train
+
+    steps = {"steps": 6, "warmup": 2, "ckpt_every": 3, "translate": 0.5}
+    refiner = {"refiner": 32, "refiner_neighbours": 8}
+    train(tiny_recipe(rooms, tmp_path / "base", model_overrides=refiner, **steps), progress=False)
+    validated = {"val": [str(rooms / "data")], "val_every": 6, "val_scenes": 2}
+    recipe = {
+        "init": str(tmp_path / "base" / "model.safetensors"),
+        "model_overrides": {**refiner, **switch},
+        "refiner_only": True,
+        **steps,
+        **validated,
+        **kw,
+    }
+    result = train(tiny_recipe(rooms, tmp_path / "tuned", **recipe), progress=False)
+    base = load_checkpoint(tmp_path / "base" / "model.safetensors")
+    return base, load_checkpoint(tmp_path / "tuned" / "model.safetensors"), result

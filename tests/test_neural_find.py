@@ -13,14 +13,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import tiny_recipe  # noqa: E402
+from conftest import fine_tune_switching_on  # noqa: E402
 
 from sslang import load_language  # noqa: E402
 from sslang.neural import find as F  # noqa: E402
 from sslang.neural import refine as R  # noqa: E402
-from sslang.neural.checkpoint import load_checkpoint  # noqa: E402
 from sslang.neural.inference import Predictor  # noqa: E402
-from sslang.neural.train import train  # noqa: E402
 
 WALLS = (
     "make_wall, id=0, a_x=1.0, a_y=1.0, a_z=0.0, b_x=1.0, b_y=5.0, b_z=0.0, height=2.5, thickness=0.0\n"
@@ -189,26 +187,8 @@ def rooms(door_rooms) -> Path:
 
 
 def test_a_fine_tune_switches_the_finder_on_and_predict_uses_it(rooms, tmp_path):
-    kw = {"steps": 6, "warmup": 2, "ckpt_every": 3, "translate": 0.5}
-    refiner = {"refiner": 32, "refiner_neighbours": 8}
-    train(tiny_recipe(rooms, tmp_path / "base", model_overrides=refiner, **kw), progress=False)
-    base = load_checkpoint(tmp_path / "base" / "model.safetensors")
+    base, ck, res = fine_tune_switching_on(rooms, tmp_path, {"finder": True})
     assert not base.model.config.finder and not base.model.refiner.finding
-    out = tmp_path / "find"
-    validated = {"val": [str(rooms / "data")], "val_every": 6, "val_scenes": 2}
-    res = train(
-        tiny_recipe(
-            rooms,
-            out,
-            init=str(tmp_path / "base" / "model.safetensors"),
-            model_overrides={**refiner, "finder": True},
-            refiner_only=True,
-            **kw,
-            **validated,
-        ),
-        progress=False,
-    )
-    ck = load_checkpoint(out / "model.safetensors")
     r = ck.model.refiner
     # The rooms have doors and no window: both finders trained (the window's on negatives only), but
     # the window's refiner head never did, so only doors are searched for.
@@ -219,7 +199,7 @@ def test_a_fine_tune_switches_the_finder_on_and_predict_uses_it(rooms, tmp_path)
             assert torch.equal(ck.model.state_dict()[k], v), k
     door = res["val_find"]["make_door"]
     assert 0.0 < door["positive"] <= 0.5 and door["anchors"] > 0 and math.isfinite(door["along_anchor"])
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (tmp_path / "tuned" / "metrics.jsonl").read_text().splitlines()]
     assert all(math.isfinite(row["loss"]) for row in rows if "loss" in row)
     from sslang.ase import load_scene_folder
 

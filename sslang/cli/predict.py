@@ -422,7 +422,9 @@ def predict_command(
     language (extensions come from the checkpoint; --ext must agree).
     With a model that has a refiner (the shipped one does), each opening's
     and box's centre and sizes and each wall endpoint are then read again
-    from the scan around them (--no-refine keeps the decoder's values).
+    from the scan around them, also from a picture of the scan (an opening
+    on its wall, a wall's end from above) where the model has a view
+    (--no-refine keeps the decoder's values).
     With a model that has a finder (the shipped one does), each decoded wall
     is first searched for the doors and windows the decoder missed, and those
     found are added (their '# logp=' is the log of the finder's probability;
