@@ -103,22 +103,42 @@ def rasterise(
     inner = torch.tensor(picture.bands[1:-1], dtype=xyz.dtype, device=xyz.device)
     reach = math.hypot(picture.half_rows, picture.half_cols, max(abs(b) for b in picture.bands))
     for s in scene.unique().tolist():
-        rows = (scene == s).nonzero()[:, 0]
         p = xyz[owner == s]
-        # Only the voxels within reach of one of this scene's anchors: a scene has 10^5 of them.
-        near = ((p[None] - anchor[rows][:, None]) ** 2).sum(-1).amin(0) <= reach**2
-        rel = p[near][None] - anchor[rows][:, None]  # [e, n, 3]
-        cos, sin = torch.cos(angle[rows])[:, None], torch.sin(angle[rows])[:, None]
-        local = (cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1], rel[..., 2])
-        ir = torch.floor((local[picture.rows] + picture.half_rows) / PIXEL).long()
-        ic = torch.floor((local[picture.cols] + picture.half_cols) / PIXEL).long()
-        d = local[picture.depth].contiguous()
-        keep = (ir >= 0) & (ir < h) & (ic >= 0) & (ic < w) & (d > picture.bands[0]) & (d < picture.bands[-1])
-        band = torch.bucketize(d, inner)
-        e = rows[:, None].expand_as(ir)
-        flat = ((e * c + band) * h + ir) * w + ic
-        img.index_add_(0, flat[keep], torch.ones(int(keep.sum()), dtype=xyz.dtype, device=xyz.device))
+        # A few anchors at a time: [anchors, voxels, 3] offsets of a 10^5-voxel scene are a few MB each.
+        for rows in (scene == s).nonzero()[:, 0].split(_CHUNK):
+            _add(img, p, rows, anchor, angle, picture, inner, reach)
     return torch.log1p(img.view(len(scene), c, h, w))
+
+
+#: Anchors rasterised together.
+_CHUNK = 16
+
+
+def _add(
+    img: torch.Tensor,
+    p: torch.Tensor,
+    rows: torch.Tensor,
+    anchor: torch.Tensor,
+    angle: torch.Tensor,
+    picture: Picture,
+    inner: torch.Tensor,
+    reach: float,
+) -> None:
+    """Count the voxels ``p`` of one scene into the flat pictures ``img`` of examples ``rows``."""
+    c, h, w = picture.shape
+    # Only the voxels within reach of one of this scene's anchors: a scene has 10^5 of them.
+    near = ((p[None] - anchor[rows][:, None]) ** 2).sum(-1).amin(0) <= reach**2
+    rel = p[near][None] - anchor[rows][:, None]  # [e, n, 3]
+    cos, sin = torch.cos(angle[rows])[:, None], torch.sin(angle[rows])[:, None]
+    local = (cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1], rel[..., 2])
+    ir = torch.floor((local[picture.rows] + picture.half_rows) / PIXEL).long()
+    ic = torch.floor((local[picture.cols] + picture.half_cols) / PIXEL).long()
+    d = local[picture.depth].contiguous()
+    keep = (ir >= 0) & (ir < h) & (ic >= 0) & (ic < w) & (d > picture.bands[0]) & (d < picture.bands[-1])
+    band = torch.bucketize(d, inner)
+    e = rows[:, None].expand_as(ir)
+    flat = ((e * c + band) * h + ir) * w + ic
+    img.index_add_(0, flat[keep], torch.ones(int(keep.sum()), dtype=p.dtype, device=p.device))
 
 
 class WallView(nn.Module):

@@ -84,6 +84,14 @@ def test_the_picture_shows_the_wall_in_the_openings_frame():
         torch.zeros(2),
     )
     assert torch.equal(two[0], img) and torch.equal(two[1], img)
+    # Many anchors of one scene (rasterised a few at a time) get what each gets alone.
+    gen = torch.Generator().manual_seed(0)
+    many = torch.rand(40, 3, generator=gen) * torch.tensor([6.0, 0.4, 2.5]) - torch.tensor([3.0, 0.2, 0.0])
+    yaws = torch.rand(40, generator=gen) * 6.0
+    together = V.rasterise(xyz, owner, torch.zeros(40, dtype=torch.long), many, yaws)
+    for k in (0, 17, 39):
+        alone = V.rasterise(xyz, owner, torch.zeros(1, dtype=torch.long), many[k : k + 1], yaws[k : k + 1])
+        assert torch.equal(together[k], alone[0]), k
 
 
 def test_a_walls_end_is_seen_from_above():
