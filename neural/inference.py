@@ -312,7 +312,6 @@ class Predictor:
         cap = self.model.config.max_length if max_tokens is None else max_tokens
         cap = min(int(cap), self.model.config.max_length, self.automaton.max_length)
         voxels: dict[int, Voxels] = {}  # of the scenes in flight only: a long stream holds no more
-        batches: dict[int, VoxelBatch] = {}  # the same, batched, for the refiner's view
         encodings: dict[int, tuple[torch.Tensor, ...]] = {}  # the same, for the refiner
 
         def stream() -> Iterator[StreamItem]:
@@ -321,7 +320,6 @@ class Predictor:
                 v = voxels[k] = self.voxelize(points)
                 payload: Any = voxel_batch([v]).to(self.device)
                 if self.refine:  # encoded here, once, for the row and for the refiner
-                    batches[k] = payload
                     encodings[k] = self.model.encode(payload, centres=True)
                     payload = encodings[k][:2]
                 yield StreamItem(
@@ -337,7 +335,7 @@ class Predictor:
         ):
             v = voxels.pop(k)
             encoded = encodings.pop(k, None)
-            one = batches.pop(k, None)
+            one = None if encoded is None else voxel_batch([v]).to(self.device)  # for the refiner's view
             [scene], [logprobs] = self._finish(
                 dec.scenes, dec.entity_logprobs, encoded, [v.origin], dec.prefix_entities, one
             )
