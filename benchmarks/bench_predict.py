@@ -10,9 +10,10 @@ Rows (see benchmarks/run.py):
   the end-to-end ratio;
 - drafting: the decode with drafts against the same loop without (``--draft 0``), alternating
   which runs first, with the model calls of each;
-- decode throughput at batch 8 (scenes/s, 24 scenes) with continuous batching (a finished scene's
-  row takes the next scene), against the same scenes one at a time, and against fixed batches of 8
-  (each decoding until its longest scene ends, as ``sslang predict`` did before);
+- throughput at batch 8 (scenes/s, 24 scenes: voxelize, encode, decode, find, refine) with
+  continuous batching (a finished scene's row takes the next scene), against the same scenes one
+  at a time, and against fixed batches of 8 (each decoding until its longest scene ends, as
+  ``sslang predict`` did before, ``Predictor.predict(continuous=False)``);
 - the mask's share of a decode step, measured directly: the steps of the decoded scenes replayed,
   once through the model alone (cached steps) and once through the automaton alone (apply + advance).
 
@@ -214,13 +215,10 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     stream = pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=8)  # continuous batching
     eight = len(clouds) / (time.perf_counter() - t0)
     # Fixed batches of 8, as predict did before continuous batching: each batch decodes until its
-    # longest scene ends (finished scenes leave the model's batch, but nothing takes their rows).
+    # longest scene ends (finished scenes leave the model's batch, but nothing takes their rows);
+    # the finder and the refiner then read the whole batch at once.
     t0 = time.perf_counter()
-    fixed: list[np.ndarray] = []
-    for a in range(0, len(clouds), 8):
-        vs = [pred.voxelize(c) for c in clouds[a : a + 8]]
-        dec = model.generate(voxel_batch(vs), auto, max_length=cap, origins=[v.origin for v in vs])
-        fixed.extend(dec.tokens)
+    fixed = [p.tokens for p in pred.predict(clouds, sampling=GREEDY, max_tokens=cap, batch_size=8, continuous=False)]
     chunked = len(clouds) / (time.perf_counter() - t0)
     same = sum(np.array_equal(a.tokens, b.tokens) for a, b in zip(singles, stream, strict=True))
     same_fixed = sum(np.array_equal(a.tokens, b) for a, b in zip(singles, fixed, strict=True))
@@ -228,7 +226,8 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     rows.append(
         {
             "benchmark": "predict throughput, batch 8 (continuous)",
-            "metric": f"scenes/s (decode, {len(clouds)} scenes of {min(lengths)}-{max(lengths)} tokens)",
+            "metric": f"scenes/s (encode, decode, find, refine; {len(clouds)} scenes of "
+            f"{min(lengths)}-{max(lengths)} tokens)",
             "value": eight,
             "unit": "scenes/s",
             "baseline": f"batch 1: {one:.3g} scenes/s; same tokens {same}/{len(clouds)}",
@@ -238,7 +237,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     rows.append(
         {
             "benchmark": "continuous batching, batch 8",
-            "metric": f"scenes/s (decode, {len(clouds)} scenes)",
+            "metric": f"scenes/s (encode, decode, find, refine; {len(clouds)} scenes)",
             "value": eight,
             "unit": "scenes/s",
             "baseline": f"fixed batches of 8: {chunked:.3g} scenes/s; same tokens {same_fixed}/{len(clouds)}",

@@ -15,9 +15,10 @@ command is centred within :data:`RADIUS` along the wall, and where its centre is
 anchors along the true walls (near each true opening, between openings, anywhere), with the walls'
 own error (:func:`find_examples`). After decoding, :func:`find_scenes` drops each decoded opening
 the finder does not see along its wall (its probability within :data:`RADIUS` of it below
-:data:`DROP`), and adds an opening at each peak above :data:`THRESHOLD` that no opening stands
-near; the refiner then writes its sizes and polishes its centre, as for every opening. An added
-opening's ``# logp=`` is the log of its probability.
+:data:`DROP`; one whose centre lies beyond its wall's ends is on no wall, and goes too), and
+adds an opening at each peak above :data:`THRESHOLD` that no opening stands near; the refiner
+then writes its sizes and polishes its centre, as for every opening. An added opening's
+``# logp=`` is the log of its probability.
 
 >>> from sslang import load_language
 >>> [(r.command, r.host) for r in findables(load_language())]
@@ -254,7 +255,8 @@ def find_scenes(
     opening is added at a peak along a wall at or above ``threshold`` with no opening (decoded,
     given, or found) of a findable command within :data:`SEPARATION`. With ``drop`` > 0, a decoded
     opening goes where the finder's probability along its wall within :data:`RADIUS` of it stays
-    below ``drop`` (or where it stands more than :data:`ACROSS` off its wall), and of two decoded
+    below ``drop`` (or where it stands more than :data:`ACROSS` off its wall, or its centre beyond
+    the wall's ends), and of two decoded
     openings of a command within :data:`SEPARATION`, the one with the lower probability goes. The
     first ``keep[i]`` entities of scene ``i`` (a given prefix) stay, first."""
     table = refinables(language)
@@ -374,6 +376,11 @@ def _support(e: Entity, r: Refinable, walls: list[Entity], along_walls: dict, in
     off = c - xy[0]
     if abs(off[0] * u[1] - off[1] * u[0]) > ACROSS:
         return 0.0  # not on its wall (nor on any: it names the nearest one): the finder sees none there
+    a, b = segment(walls[host])
+    length = float(np.linalg.norm(b[:2] - a[:2]))
+    along = float((c - a[:2]) @ (b[:2] - a[:2])) / max(length, 1e-12)
+    if along < 0.0 or along > length:
+        return 0.0  # beyond its wall's ends, and so on no wall (it names the nearest): nothing to cut
     near = np.abs((xy - c) @ u) <= RADIUS
     return float(prob[near].max()) if near.any() else 1.0
 

@@ -173,6 +173,7 @@ class Predictor:
         beam: int = 1,
         samples: int = 1,
         draft: int = DRAFT,
+        continuous: bool = True,
     ) -> list[Prediction]:
         """Decode one scene per cloud, ``batch_size`` clouds at a time; scenes in world coordinates.
 
@@ -184,7 +185,8 @@ class Predictor:
         cloud (one encoding) and keeps the one of the highest mean token log-probability. Otherwise,
         with more than one cloud, the batch is continuous (:meth:`predict_stream`). ``draft``: tokens
         drafted ahead of each decoder call and checked in it (the same scenes in fewer calls; 0 = off),
-        where a scene decodes alone (``batch_size`` 1).
+        where a scene decodes alone (``batch_size`` 1). ``continuous=False`` decodes fixed batches of
+        ``batch_size`` instead, each until its longest scene ends (the same scenes, up to rounding).
         """
         if samples < 1:
             raise SslangError(f"samples must be >= 1, got {samples}")
@@ -193,7 +195,7 @@ class Predictor:
             prefixes = [prefix] * len(points_list) if isinstance(prefix, Scene) else list(prefix)
             if len(prefixes) != len(points_list):
                 raise SslangError(f"{len(prefixes)} prefixes for {len(points_list)} point clouds")
-        if beam == 1 and samples == 1 and batch_size > 1 and len(points_list) > 1:
+        if continuous and beam == 1 and samples == 1 and batch_size > 1 and len(points_list) > 1:
             items = zip(points_list, prefixes or [None] * len(points_list), strict=True)
             done = dict(
                 self.predict_stream(items, sampling=sampling, max_tokens=max_tokens, seed=seed, batch_size=batch_size)

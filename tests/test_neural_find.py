@@ -170,6 +170,16 @@ def test_the_finder_adds_what_the_decoder_missed_where_nothing_stands():
     ref.find = _peaks_at([(1.0, 3.0)], "make_door", lang, width=F.RADIUS, logit=0.0)  # seen, not found
     [gone], _ = F.find_scenes(ref, [adrift], [np.zeros(3)], lang, memory, mask, centres, [origin], drop=0.5)
     assert [e.command for e in gone] == ["make_wall", "make_wall"]
+    # ... and one on its wall's line past its end (wall 0 ends at y = 5): on no wall, nothing to cut.
+    # (No anchor stands there, so the finder cannot say; it is gone all the same.)
+    ref.find = _peaks_at([], "make_door", lang)
+    past = lang.read(WALLS + DOOR.replace("position_y=3.0", "position_y=5.6"))
+    [beyond], _ = F.find_scenes(ref, [past], [np.zeros(3)], lang, memory, mask, centres, [origin], drop=0.5)
+    assert [e.command for e in beyond] == ["make_wall", "make_wall"]
+    ref.find = _peaks_at([(1.0, 4.95)], "make_door", lang, width=F.RADIUS)  # it sees one near the end
+    end = lang.read(WALLS + DOOR.replace("position_y=3.0", "position_y=4.95"))  # near its end, still on it
+    [kept_near_end], _ = F.find_scenes(ref, [end], [np.zeros(3)], lang, memory, mask, centres, [origin], drop=0.5)
+    assert [e.command for e in kept_near_end] == ["make_wall", "make_wall", "make_door"]
     # ... and a given one stays whatever the finder says.
     ref.find = _peaks_at([], "make_door", lang)
     [given], _ = F.find_scenes(ref, [decoded], lps, lang, memory, mask, centres, [origin], keep=[3], drop=0.5)

@@ -14,6 +14,7 @@ from sslang.automaton import build_automaton  # noqa: E402
 from sslang.decoding import Sampling  # noqa: E402
 from sslang.neural.inference import Predictor, voxel_batch  # noqa: E402
 from sslang.neural.model import build_model  # noqa: E402
+from sslang.neural.quantize import quantize_int8  # noqa: E402
 from sslang.voxels import voxelize  # noqa: E402
 
 WALLS = """\
@@ -155,6 +156,26 @@ def test_continuous_batching_gives_each_cloud_what_it_decodes_alone(lang, model,
         assert a.tokens.tolist() == b.tokens.tolist()
         np.testing.assert_allclose(a.token_logprobs, b.token_logprobs, atol=1e-4)
         assert a.scene == b.scene and a.origin.tolist() == b.origin.tolist() and a.voxels == b.voxels
+    if sampling.greedy:  # and fixed batches of 3 (a sample's draw depends on the batching)
+        fixed = p.predict(clouds, sampling=sampling, max_tokens=80, batch_size=3, continuous=False)
+        assert [f.tokens.tolist() for f in fixed] == [a.tokens.tolist() for a in alone]
+        assert [f.scene for f in fixed] == [a.scene for a in alone]
+
+
+def test_int8_weights_write_the_same_scene_drafted_batched_or_alone(lang, restless):
+    # an int8 row's product must not depend on the rows beside it (see sslang.neural.quantize)
+    import copy
+
+    int8 = copy.deepcopy(restless)
+    quantize_int8(int8.decoder)
+    auto = build_automaton(lang, "native")
+    voxels = [voxelize(c) for c in _clouds(2)]
+    alone = [int8.generate(voxel_batch([v]), auto, max_length=70, origins=[v.origin], draft=0) for v in voxels]
+    for v, a in zip(voxels, alone, strict=True):
+        drafted = int8.generate(voxel_batch([v]), auto, max_length=70, origins=[v.origin])
+        assert drafted.tokens[0].tolist() == a.tokens[0].tolist() and drafted.model_calls < a.model_calls
+    both = int8.generate(voxel_batch(voxels), auto, max_length=70, origins=[v.origin for v in voxels])
+    assert [t.tolist() for t in both.tokens] == [a.tokens[0].tolist() for a in alone]
 
 
 @pytest.mark.parametrize("sampling", [Sampling(temperature=0.0), Sampling(temperature=1.0, top_p=0.9)])
