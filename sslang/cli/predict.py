@@ -386,8 +386,9 @@ def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
 @click.option(
     "--no-find",
     is_flag=True,
-    help="Write only the openings the decoder wrote: skip the model's finder (which searches along "
-    "each decoded wall for the doors and windows the decoder missed), where the model has one.",
+    help="Write the openings the decoder wrote, all of them and only them: skip the model's finder "
+    "(which searches along each decoded wall for the doors and windows the decoder missed, and drops "
+    "the decoded ones it does not see there), where the model has one.",
 )
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary.")
@@ -427,8 +428,9 @@ def predict_command(
     (--no-refine keeps the decoder's values).
     With a model that has a finder (the shipped one does), each decoded wall
     is first searched for the doors and windows the decoder missed, and those
-    found are added (their '# logp=' is the log of the finder's probability;
-    --no-find turns it off).
+    found are added (their '# logp=' is the log of the finder's probability);
+    a decoded one it does not see along its wall, or one off its wall or
+    beyond its ends, or a repeat, is dropped (--no-find turns it off).
 
     \b
     Examples:
