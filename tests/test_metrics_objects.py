@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sslang import Entity, Scene, load_language
@@ -82,15 +82,25 @@ boxes = st.tuples(
 )
 
 
+# Two boxes whose long sides coincide: GEOS 3.14's floating-point overlay gives their
+# intersection an area of 0 (one lies inside the other); its snap-rounding overlay does not.
+_COINCIDENT_SIDES = (
+    (-1.1375524628474138, 0.0, 0.0, -0.22539290433584203, 0.65625, 0.25, 1.0),
+    (-1.1375524628474138, 0.0, 0.0, -0.22539290433584203, 0.6734277106740942, 0.25, 1.0),
+)
+
+
 @settings(max_examples=200, deadline=None)
 @given(boxes, boxes)
+@example(*_COINCIDENT_SIDES)
 def test_iou_agrees_with_shapely_and_is_symmetric(a, b):
     pa, pb = (
         shapely.Polygon(rectangle(a[0], a[1], a[3], a[4], a[5])),
         shapely.Polygon(rectangle(b[0], b[1], b[3], b[4], b[5])),
     )
     dz = max(0.0, min(a[2] + a[6] / 2, b[2] + b[6] / 2) - max(a[2] - a[6] / 2, b[2] - b[6] / 2))
-    inter = pa.intersection(pb).area * dz
+    # snapped to a 1e-12 m grid: robust where the sides coincide, off by ~1e-11 m² at most
+    inter = shapely.intersection(pa, pb, grid_size=1e-12).area * dz
     expected = inter / (a[4] * a[5] * a[6] + b[4] * b[5] * b[6] - inter)
     assert box_iou(a, b) == pytest.approx(expected, abs=1e-9)
     assert box_iou(b, a) == pytest.approx(box_iou(a, b), abs=1e-12)
