@@ -267,7 +267,7 @@ class Predictor:
             origins,
             keep,
             self.find,
-            voxel_positions(voxels),
+            None if voxels is None else voxel_positions(voxels),
         )
 
     @torch.no_grad()

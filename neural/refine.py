@@ -416,20 +416,22 @@ class Refiner(nn.Module):
         for c in self.viewing:
             self.register_buffer(f"viewed_{c}", torch.zeros(()))
 
+    def _ran(self, flag: str, command: str) -> bool:
+        """Whether the head that :meth:`_heads` marks in buffer ``flag + command`` ever trained."""
+        marked = getattr(self, f"{flag}{command}", None)
+        return marked is not None and bool(marked > 0)
+
     def is_trained(self, command: str) -> bool:
         """Whether ``command``'s head has been through training (see :meth:`forward`)."""
-        flag = getattr(self, f"trained_{command}", None)
-        return flag is not None and bool(flag > 0)
+        return self._ran("trained_", command)
 
     def is_viewed(self, command: str) -> bool:
         """Whether the view's head for ``command`` has been through training (see :meth:`forward`)."""
-        flag = getattr(self, f"viewed_{command}", None)
-        return flag is not None and bool(flag > 0)
+        return self._ran("viewed_", command)
 
     def is_found(self, command: str) -> bool:
         """Whether the finder's head for ``command`` has been through training (see :meth:`find`)."""
-        flag = getattr(self, f"found_{command}", None)
-        return flag is not None and bool(flag > 0)
+        return self._ran("found_", command)
 
     def _read(
         self,
