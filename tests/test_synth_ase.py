@@ -4,6 +4,7 @@ determinism, a seed sweep)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -170,7 +171,7 @@ def test_a_seed_sweep_of_2000_scenes_never_raises(style):
 
 
 def test_unknown_style_and_objects_are_errors():
-    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase, room"):
+    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase, ase-v1, room"):
         get_style("loft")
     with pytest.raises(SslangError, match="objects must be one of none, boxes"):
         get_style("ase", objects="all")
@@ -193,6 +194,29 @@ def test_cli_style_and_objects(tmp_path):
     res = r.invoke(main, ["synth", "--out", str(boxes), "--scenes", "1", "--no-points", "-q", "--objects", "boxes"])
     assert res.exit_code == 0, res.output
     assert "make_bbox" in (scene_dir(boxes, 0) / "ase_scene_language.txt").read_text()
+
+
+def test_ase_puts_openings_against_wall_ends_and_ase_v1_never(tmp_path):
+    # Real scene 0: 4 of its 7 doors and windows end 0.12-0.15 m from a wall end. ase-v1 (the data
+    # of the shipped model's stages 12-19) kept every one 0.2 m or more from both ends.
+    share = "share of doors and windows within 0.2 m of a wall end"
+    margin = "door or window: margin to its wall's nearer end (m)"
+    figures = {}
+    for style in ("ase", "ase-v1"):
+        synthesize(tmp_path / style, 16, 3, points=False, progress=False, style=style)
+        st = dataset_stats([tmp_path / style])
+        assert st[margin].n > 40
+        figures[style] = (st[share].mean, min(st[margin].values))
+    assert 0.3 <= figures["ase"][0] <= 0.7 and figures["ase"][1] >= 0.1 - 1e-4
+    assert figures["ase-v1"][0] == 0.0 and figures["ase-v1"][1] >= 0.2 - 1e-4
+
+
+def test_ase_v1_makes_the_shipped_models_data_again():
+    # `sslang synth --style ase-v1 --seed 13` must keep making set 13 (neural/shipped/small.toml): the
+    # first scene's target, as the set trained on has it.
+    made = make_scene(STYLES["ase-v1"], load_language(), 13, 0, points=False)
+    digest = hashlib.sha256(made.target.write().encode()).hexdigest()
+    assert digest == "b4edd572543dcf120d739d5594bb5c93acf8f1bc311f31eea66f1bfe374edaca"
 
 
 def test_room_style_is_ase_with_one_room(tmp_path):

@@ -286,7 +286,13 @@ def _door_between(
         w, h = _door_size(rng, plan.height, piece.length - 2 * MARGIN - 0.2, opts)
         if w < opts.min_door_width:
             continue
-        t = _uniform(rng, MARGIN + 0.1 + w / 2, piece.length - MARGIN - 0.1 - w / 2)
+        end = _at_end(rng, opts)
+        if end is None:
+            t, m = _uniform(rng, MARGIN + 0.1 + w / 2, piece.length - MARGIN - 0.1 - w / 2), MARGIN
+        else:
+            m, first = end
+            t = m + w / 2 if first else piece.length - m - w / 2
+            m -= 1e-9  # the edge lies at m: rounding must not refuse it
         c = np.asarray(piece.interpolate(t).coords[0])
         hosts = []
         for room in (i, j):
@@ -295,7 +301,7 @@ def _door_between(
                 wall = plan.walls[wid]
                 s = float(np.dot(c - wall.a, wall.u))
                 d = float(np.dot(c - wall.a, wall.inward))
-                if abs(d + plan.gap / 2) < 1e-3 and wall.is_free(s - w / 2, s + w / 2):
+                if abs(d + plan.gap / 2) < 1e-3 and wall.is_free(s - w / 2, s + w / 2, end_margin=min(m, MARGIN)):
                     best = (wid, s)
             if best is None:
                 break
@@ -322,7 +328,7 @@ def _exterior_openings(rng: np.random.Generator, plan: Plan, opts: PlanOptions) 
             wid = outside[int(rng.integers(len(outside)))]
             wall = plan.walls[wid]
             w, h = _door_size(rng, H, wall.length - 2 * MARGIN, opts)
-            placed = w >= opts.min_exterior_door_width and _on_wall(rng, plan, wid, w, "door", 0.0, h)
+            placed = w >= opts.min_exterior_door_width and _on_wall(rng, plan, wid, w, "door", 0.0, h, opts)
             if placed:
                 placed_doors += 1
                 break
@@ -338,21 +344,37 @@ def _exterior_openings(rng: np.random.Generator, plan: Plan, opts: PlanOptions) 
                 w = _mixture(rng, opts.window_widths, ext - 2 * MARGIN)
                 h = _uniform(rng, h_lo, min(h_hi, H - 0.4))
                 bottom = _uniform(rng, s_lo, max(s_lo + 0.01, min(s_hi, H - 0.1 - h)))
-                if _on_wall(rng, plan, wid, w, "window", bottom, h):
+                if _on_wall(rng, plan, wid, w, "window", bottom, h, opts):
                     break
     return True
 
 
-def _on_wall(rng: np.random.Generator, plan: Plan, wid: int, w: float, kind: str, bottom: float, h: float) -> bool:
+def _on_wall(
+    rng: np.random.Generator, plan: Plan, wid: int, w: float, kind: str, bottom: float, h: float, opts: PlanOptions
+) -> bool:
     wall = plan.walls[wid]
-    if wall.length < w + 2 * MARGIN:
-        return False
-    s = _uniform(rng, MARGIN + w / 2, wall.length - MARGIN - w / 2)
-    if not (wall.is_exterior(s - w / 2, s + w / 2) and wall.is_free(s - w / 2, s + w / 2)):
+    end = _at_end(rng, opts)
+    if end is None:
+        if wall.length < w + 2 * MARGIN:
+            return False
+        s, m = _uniform(rng, MARGIN + w / 2, wall.length - MARGIN - w / 2), MARGIN
+    else:
+        m, first = end
+        s = m + w / 2 if first else wall.length - m - w / 2
+        m -= 1e-9  # the edge lies at m: rounding must not refuse it
+    if not (wall.is_exterior(s - w / 2, s + w / 2) and wall.is_free(s - w / 2, s + w / 2, end_margin=m)):
         return False
     wall.taken.append((s - w / 2, s + w / 2))
     plan.openings.append(Opening(kind, (wid, None), wall.point(s), bottom, w, h))
     return True
+
+
+def _at_end(rng: np.random.Generator, opts: PlanOptions) -> tuple[float, bool] | None:
+    """None (the opening goes anywhere), or (margin, whether against the stretch's first end):
+    ``opts.p_at_end`` of the time. Draws nothing when that is 0, so such styles keep their scenes."""
+    if opts.p_at_end <= 0 or rng.random() >= opts.p_at_end:
+        return None
+    return _uniform(rng, *opts.end_margin), bool(rng.random() < 0.5)
 
 
 def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:

@@ -55,6 +55,11 @@ class PlanOptions:
     window_sill: tuple[float, float] = (0.05, 1.0)  # m above the floor
     p_window: float = 0.45  # an outside wall has a window
     p_second_window: float = 0.3  # ... and a second one, when more than 5 m of it face outside
+    #: an opening is placed against one end of its wall (an outside wall, or a partition's shared
+    #: stretch), its near edge ``end_margin`` from it, else anywhere at least MARGIN from both: in
+    #: real scene 0, 4 of the 7 doors and windows end 0.12-0.15 m from a wall's end (median 0.14 m)
+    p_at_end: float = 0.6
+    end_margin: tuple[float, float] = (0.1, 0.2)  # m
     max_wall: float = 16.0  # m: a plan with a longer wall is redrawn
     furnish: bool = True
 
@@ -82,6 +87,7 @@ APARTMENT_PLAN = PlanOptions(
     window_sill=(0.1, 1.1),
     p_window=0.6,
     p_second_window=0.5,
+    p_at_end=0.0,
     max_wall=float("inf"),
 )
 
@@ -119,9 +125,11 @@ class Wall:
     def point(self, s: float) -> np.ndarray:
         return self.a + self.u * s
 
-    def is_free(self, s0: float, s1: float, margin: float = MARGIN) -> bool:
-        """Whether [s0, s1] keeps ``margin`` from the ends and from every opening."""
-        if s0 < margin or s1 > self.length - margin:
+    def is_free(self, s0: float, s1: float, margin: float = MARGIN, end_margin: float | None = None) -> bool:
+        """Whether [s0, s1] keeps ``margin`` from every opening, and ``end_margin`` (default
+        ``margin``) from the ends."""
+        ends = margin if end_margin is None else end_margin
+        if s0 < ends or s1 > self.length - ends:
             return False
         return all(s1 + margin <= t0 or s0 - margin >= t1 for t0, t1 in self.taken)
 

@@ -8,7 +8,8 @@ whatever of them a folder has), and measures:
   the wall height, the scene's span, axis-aligned walls, open wall loops,
   wall lines out of id order, doors and windows (counts, sizes, sills, the
   space above doors, the share of doors naming two walls and the partition
-  gap between them), object boxes, layout tokens (ase profile, no boxes);
+  gap between them, how far each ends from its wall's nearer end), object
+  boxes, layout tokens (ase profile, no boxes);
 - **point cloud**: points before and after the release's filter (pass rate),
   shares within 5 cm of a wall, on the floor and on the ceiling, more than
   2 cm behind a wall line, the walls, doors and windows with no points on
@@ -269,6 +270,11 @@ def _layout(st: DatasetStats, scene: Scene) -> None:
         st.add(g, "window width (m)", w["width"])
         st.add(g, "window height (m)", w["height"])
         st.add(g, "window sill (m)", w["position_z"] - w["height"] / 2)
+    for e in (*doors, *windows):
+        margin = _end_margin(e, by_id.get(int(e["wall0_id"])))
+        if margin is not None:
+            st.add(g, "door or window: margin to its wall's nearer end (m)", margin)
+            st.add(g, "share of doors and windows within 0.2 m of a wall end", float(margin < 0.2))
     st.add(g, "object boxes per scene", len(scene.of("make_bbox")))
     try:
         from ..scene import Scene as _Scene
@@ -277,6 +283,20 @@ def _layout(st: DatasetStats, scene: Scene) -> None:
         st.add(g, "layout tokens per scene (ase profile)", len(scene.language.tokenizer("ase").tokenize(layout)))
     except SslangError:
         pass
+
+
+def _end_margin(opening, wall) -> float | None:
+    """How far the opening's nearer edge lies from an end of its (first) wall, along it."""
+    if wall is None:
+        return None
+    a = np.array([wall["a_x"], wall["a_y"]], dtype=float)
+    u = np.array([wall["b_x"], wall["b_y"]], dtype=float) - a
+    length = float(np.hypot(*u))
+    if length < 1e-9:
+        return None
+    s = float((np.array([opening["position_x"], opening["position_y"]], dtype=float) - a) @ u) / length
+    half = float(opening["width"]) / 2
+    return min(s - half, length - s - half)
 
 
 def _line_distance(a, b) -> float:
