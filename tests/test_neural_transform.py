@@ -132,9 +132,11 @@ def test_canonical_order_keeps_each_door_on_its_wall():
     back = tok.detokenize(tok.tokenize(scene.canonical()).tokens)
     back_walls = {e.id: e for e in back if e.command == "make_wall"}
     keys = ("a_x", "a_y", "b_x", "b_y")
+    # Paired in canonical order, which detokenize keeps (it numbers the doors anew in that order,
+    # so their ids pair up only where canonical order is id order).
     for e, f in zip(
-        sorted((e for e in scene.canonical() if e.command == "make_door"), key=lambda e: e.id),
-        sorted((e for e in back if e.command == "make_door"), key=lambda e: e.id),
+        (e for e in scene.canonical() if e.command == "make_door"),
+        (e for e in back if e.command == "make_door"),
         strict=True,
     ):
         w, v = walls[e["wall0_id"]], back_walls[f["wall0_id"]]
