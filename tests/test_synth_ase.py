@@ -171,7 +171,7 @@ def test_a_seed_sweep_of_2000_scenes_never_raises(style):
 
 
 def test_unknown_style_and_objects_are_errors():
-    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase, ase-v1, room"):
+    with pytest.raises(SslangError, match="unknown style 'loft'; styles: apartment, ase, ase-v1, ase-v2, room"):
         get_style("loft")
     with pytest.raises(SslangError, match="objects must be one of none, boxes"):
         get_style("ase", objects="all")
@@ -211,12 +211,31 @@ def test_ase_puts_openings_against_wall_ends_and_ase_v1_never(tmp_path):
     assert figures["ase-v1"][0] == 0.0 and figures["ase-v1"][1] >= 0.2 - 1e-4
 
 
-def test_ase_v1_makes_the_shipped_models_data_again():
-    # `sslang synth --style ase-v1 --seed 13` must keep making set 13 (neural/shipped/small.toml): the
-    # first scene's target, as the set trained on has it.
-    made = make_scene(STYLES["ase-v1"], load_language(), 13, 0, points=False)
-    digest = hashlib.sha256(made.target.write().encode()).hexdigest()
-    assert digest == "b4edd572543dcf120d739d5594bb5c93acf8f1bc311f31eea66f1bfe374edaca"
+@pytest.mark.parametrize(
+    ("style", "seed", "digest"),
+    [
+        ("ase-v1", 13, "b4edd572543dcf120d739d5594bb5c93acf8f1bc311f31eea66f1bfe374edaca"),
+        ("ase-v2", 14, "ed221c39bd8989709b722e920b0c5d8eb08b8df915cb1e87a425941220c2c9cf"),
+    ],
+)
+def test_old_styles_make_the_shipped_models_data_again(style, seed, digest):
+    # `--style ase-v1 --seed 13` and `--style ase-v2 --seed 14` must keep making sets 13 and 14
+    # (neural/shipped/small.toml): the first scene's target, as the set trained on has it.
+    made = make_scene(STYLES[style], load_language(), seed, 0, points=False)
+    assert hashlib.sha256(made.target.write().encode()).hexdigest() == digest
+
+
+def test_ase_puts_some_window_sills_high_and_ase_v2_none(tmp_path):
+    # Real ASE sills reach 2.40 m (median 0.50 m; scene 0 has one at 1.64 m); before, every
+    # synthetic sill was at most 1.0 m.
+    sill = "window sill (m)"
+    highs = {}
+    for style in ("ase", "ase-v2"):
+        synthesize(tmp_path / style, 16, 4, points=False, progress=False, style=style)
+        values = np.array(dataset_stats([tmp_path / style])[sill].values)
+        assert len(values) > 20
+        highs[style] = float((values > 1.0 + 1e-6).mean())
+    assert 0.05 <= highs["ase"] <= 0.4 and highs["ase-v2"] == 0.0
 
 
 def test_room_style_is_ase_with_one_room(tmp_path):

@@ -32,12 +32,13 @@ def _shard(value: str | None) -> tuple[int, int]:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @click.option(
     "--style",
-    type=click.Choice(["ase", "ase-v1", "room", "apartment"]),
+    type=click.Choice(["ase", "ase-v1", "ase-v2", "room", "apartment"]),
     default="ase",
     show_default=True,
     help=(
         "ase: calibrated on real ASE scenes; ase-v1: ase before openings were placed against wall ends "
-        "(the shipped model's data); room: ase with one room per scene (a first training stage); "
+        "(stages 12-19's data); ase-v2: ase before high window sills (stage 20's data); "
+        "room: ase with one room per scene (a first training stage); "
         "apartment: grids of small rooms (README, Synthetic training data)."
     ),
 )

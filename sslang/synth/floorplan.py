@@ -344,6 +344,11 @@ def _exterior_openings(rng: np.random.Generator, plan: Plan, opts: PlanOptions) 
                 w = _mixture(rng, opts.window_widths, ext - 2 * MARGIN)
                 h = _uniform(rng, h_lo, min(h_hi, H - 0.4))
                 bottom = _uniform(rng, s_lo, max(s_lo + 0.01, min(s_hi, H - 0.1 - h)))
+                # Drawn only where high sills are asked for, so that other styles keep their scenes.
+                if opts.p_high_sill > 0 and rng.random() < opts.p_high_sill:
+                    top = min(opts.high_sill[1], H - 0.1 - h)
+                    if top > opts.high_sill[0]:
+                        bottom = _uniform(rng, opts.high_sill[0], top)
                 if _on_wall(rng, plan, wid, w, "window", bottom, h, opts):
                     break
     return True

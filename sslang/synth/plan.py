@@ -53,6 +53,10 @@ class PlanOptions:
     window_widths: tuple[tuple[float, float, float], ...] = ((0.9, 1.0, 2.8), (0.1, 2.8, 5.0))
     window_height: tuple[float, float] = (1.2, 2.9)  # m, at most the wall height - 0.4
     window_sill: tuple[float, float] = (0.05, 1.0)  # m above the floor
+    #: a window sits high instead, its sill ``high_sill`` above the floor (as far as the wall's
+    #: height allows): real ASE sills reach 2.40 m (median 0.50 m); scene 0 has one at 1.64 m
+    p_high_sill: float = 0.2
+    high_sill: tuple[float, float] = (1.0, 2.4)  # m
     p_window: float = 0.45  # an outside wall has a window
     p_second_window: float = 0.3  # ... and a second one, when more than 5 m of it face outside
     #: an opening is placed against one end of its wall (an outside wall, or a partition's shared
@@ -88,6 +92,7 @@ APARTMENT_PLAN = PlanOptions(
     p_window=0.6,
     p_second_window=0.5,
     p_at_end=0.0,
+    p_high_sill=0.0,
     max_wall=float("inf"),
 )
 

@@ -3,7 +3,7 @@
 A :class:`Style` bundles what ``sslang synth --style NAME`` draws from: the floor plans
 (:class:`~sslang.synth.plan.PlanOptions`), the walk (:class:`~sslang.synth.walk.WalkOptions`),
 the simulated scan (:class:`~sslang.synth.simulate.SimOptions`) and the conventions of the
-target file (object boxes, open wall loops, wall order). Four are shipped:
+target file (object boxes, open wall loops, wall order). Five are shipped:
 
 - ``ase`` (the default): calibrated on real Aria Synthetic Environments scenes
   (figures in the README): 1-5 rooms skewed to 1-3, large rooms, one wall height
@@ -11,11 +11,13 @@ target file (object boxes, open wall loops, wall order). Four are shipped:
   0.114-0.169 m, doors 1.0-1.95 m wide and about 1.98 m high, large windows; an
   occasional open wall loop and wall lines out of id order; no object boxes in the
   target (the furniture stays in the scan as clutter); closed exterior doors,
-  window frames, per-pixel density and an ASE-like walk. Half the doors and windows sit
-  against an end of their wall (their edge 0.1-0.2 m from it), as 4 of real scene 0's 7 do.
-- ``ase-v1``: the ``ase`` style as it was before that (every opening at least 0.2 m from a
-  wall's end, anywhere along it): the data of the shipped model's stages 12 to 19, which
+  window frames, per-pixel density and an ASE-like walk. 60 % of the doors and windows sit
+  against an end of their wall (their edge 0.1-0.2 m from it), as 4 of real scene 0's 7 do,
+  and a fifth of the windows sit high (sills 1.0-2.4 m; real ASE sills reach 2.40 m).
+- ``ase-v1``: the ``ase`` style before both (every opening at least 0.2 m from a wall's end,
+  anywhere along it; sills up to 1.0 m): the data of the shipped model's stages 12 to 19, which
   ``--style ase-v1`` makes again scene for scene.
+- ``ase-v2``: the ``ase`` style before high sills: stage 20's data, likewise.
 - ``room``: the ``ase`` style with one room per scene (4-10 walls, about 60 layout tokens):
   the first stage of a training curriculum, where a model learns to read walls off the cloud
   before it meets whole floors.
@@ -32,7 +34,7 @@ Scene ``k`` of a dataset depends only on (seed, k, language, style).
 >>> len(full.of("make_bbox")) > 0, len(target.of("make_bbox")), target == s.target(full, seed=1, index=0)
 (True, 0, True)
 >>> sorted(STYLES)
-['apartment', 'ase', 'ase-v1', 'room']
+['apartment', 'ase', 'ase-v1', 'ase-v2', 'room']
 """
 
 from __future__ import annotations
@@ -152,8 +154,13 @@ STYLES: dict[str, Style] = {
     "ase": Style("ase", "calibrated on real ASE scenes: few large rooms, closed exterior doors, ASE-like walk"),
     "ase-v1": Style(
         "ase-v1",
-        "the ase style before openings were placed against wall ends (2026-12-23): the shipped model's data",
-        plan=replace(PlanOptions(), p_at_end=0.0),
+        "the ase style before openings were placed against wall ends (2026-12-23): stages 12-19's data",
+        plan=replace(PlanOptions(), p_at_end=0.0, p_high_sill=0.0),
+    ),
+    "ase-v2": Style(
+        "ase-v2",
+        "the ase style before high window sills (2026-12-23): stage 20's data",
+        plan=replace(PlanOptions(), p_high_sill=0.0),
     ),
     "room": Style(
         "room",
