@@ -8,7 +8,9 @@ the sslang version, the validation figures, and a checksum of the tensor bytes.
 
 Loading into another language remaps by meaning, because ids cannot be trusted across languages
 (native value ids shift when a command is added): old rows are kept under their new ids, rows for
-new tokens and slots start from the mean of their kind (commands, values, fields of the same kind).
+new tokens start from the mean of their kind (a new command's token from the old commands'), new
+slots from the mean of the old slots most like them (the same parameter name and type, else the
+same type, else the same kind), so that a new command's fields start apart.
 A removed command or parameter, a changed range or resolution, or another profile is refused with
 a message saying what differs.
 
@@ -29,7 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -299,16 +301,29 @@ def remap_state(
     slot_map = [old_slots.get(s["name"]) for s in new["slots"]]
     token_kind = [_token_kind(t) for t in new["tokens"]]
     old_token_kind = [_token_kind(t) for t in old["tokens"]]
-    slot_kind = [s["kind"] for s in new["slots"]]
-    old_slot_kind = [s["kind"] for s in old["slots"]]
     out = dict(state)
     for key in TOKEN_ROWS:
         if key in state:
             out[key] = _remap_rows(state[key], token_map, token_kind, old_token_kind)
+    # A new slot starts where the old slots most like it are: those of the same parameter name and
+    # type (a new command's position_x from the doors' and windows' position_x), else of the same
+    # type (its angle from the boxes' yaw), else of the same kind. One mean over every real slot
+    # would start all of a new command's fields alike, so that the decoder could not tell where in
+    # the entity it is writing (its yaw came out as a height).
+    slot_keys = [_slot_keys(s) for s in new["slots"]]
+    old_slot_keys = [_slot_keys(s) for s in old["slots"]]
     for key in SLOT_ROWS:
         if key in state:
-            out[key] = _remap_rows(state[key], slot_map, slot_kind, old_slot_kind)
+            out[key] = _remap_rows(state[key], slot_map, slot_keys, old_slot_keys)
     return out
+
+
+def _slot_keys(slot: dict) -> list[str]:
+    """What a slot is like, most specific first: its parameter and type, its type, its kind."""
+    param = slot["name"].rsplit(".", 1)[-1]
+    if not slot["field"]:
+        return [slot["kind"]]
+    return [f"{param}|{slot['field']}", slot["field"], slot["kind"]]
 
 
 def _token_kind(name: str) -> str:
@@ -330,16 +345,33 @@ def _describe_field(sig: str) -> str:
     return " ".join(str(p) for p in parts)
 
 
-def _remap_rows(w: torch.Tensor, mapping: list[int | None], kinds: list[str], old_kinds: list[str]) -> torch.Tensor:
+def _remap_rows(
+    w: torch.Tensor,
+    mapping: list[int | None],
+    kinds: Sequence[str | Sequence[str]],
+    old_kinds: Sequence[str | Sequence[str]],
+) -> torch.Tensor:
+    """Rows of ``w`` in the new ids' order: an old row where ``mapping`` has one, else the mean of the
+    old rows of the first of its kinds (a kind, or kinds most specific first) that any old row has."""
+
+    def as_list(k: str | Sequence[str]) -> list[str]:
+        return [k] if isinstance(k, str) else list(k)
+
+    old_lists = [as_list(k) for k in old_kinds]
     rows = []
     means: dict[str, torch.Tensor] = {}
     for i, src in enumerate(mapping):
         if src is not None:
             rows.append(w[src])
             continue
-        kind = kinds[i]
-        if kind not in means:
-            same = [j for j, k in enumerate(old_kinds) if k == kind and j < len(w)]
-            means[kind] = w[same].mean(0) if same else w.mean(0)
-        rows.append(means[kind])
+        for kind in as_list(kinds[i]):
+            if kind not in means:
+                same = [j for j, ks in enumerate(old_lists) if kind in ks and j < len(w)]
+                if not same:
+                    continue
+                means[kind] = w[same].mean(0)
+            rows.append(means[kind])
+            break
+        else:
+            rows.append(w.mean(0))
     return torch.stack(rows).contiguous()

@@ -47,7 +47,8 @@ import torch
 
 from sslang.errors import SslangError
 from sslang.language import Language, load_language
-from sslang.tokenizer import Tokenizer
+from sslang.tokenizer import PART, STOP, Tokenizer
+from sslang.values import Real
 
 from .checkpoint import load_checkpoint, read_metadata, save_checkpoint
 from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, collate, find_scene_folders
@@ -109,6 +110,15 @@ class Recipe:
         metadata={
             "help": "Weight of the refiner's loss (smooth L1 of its corrections and sizes, m) beside the "
             "cross-entropy, when the model has a refiner ([model] refiner > 0)."
+        },
+    )
+    new_weight: float = field(
+        default=10.0,
+        metadata={
+            "help": "Weight of the cross-entropy (and distance) of the entities of a command the --init "
+            "checkpoint was not trained with: their PART, command and value tokens. A new command has a few "
+            "tokens among a scene's hundreds, and its PART competes with the STOP the model knows well: at "
+            "1 (as any token) a 300-step fine-tune never wrote make_stairs."
         },
     )
     refiner_only: bool = field(
@@ -266,6 +276,7 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         "clip",
         "distance_loss",
         "refine_weight",
+        "new_weight",
         "translate",
         "val_fraction",
     ):
@@ -741,7 +752,10 @@ def _build(recipe: Recipe, language: Language, d: _Dist) -> tuple[SceneScriptMod
     if recipe.init:
         ck = load_checkpoint(recipe.init, language, profile=recipe.profile)
         model = _grown(ck.model, recipe, language.tokenizer(recipe.profile))
+        known = set((ck.info.get("vocabulary") or {}).get("commands", ()))
+        new = [c for c in language.tokenizer(recipe.profile).commands if c not in known]
         info = {"init": str(recipe.init), "init_step": ck.info.get("step"), "remapped": ck.remapped}
+        info["new_commands"] = new
     else:
         config = config_from_dict({**PRESETS[recipe.model].as_dict(), **recipe.model_overrides})
         model = build_model(config, language.tokenizer(recipe.profile))
@@ -789,6 +803,16 @@ def train(
     model, init_info = _build(recipe, language, d)
     refine = model.refiner is not None
     finding = tuple(model.refiner.finding) if refine else ()
+    new_commands = list(init_info.get("new_commands", ()))
+    new_weight = None
+    if recipe.new_weight != 1 and new_commands and not recipe.refiner_only:
+        new_weight = EntityWeights(tok, new_commands, recipe.new_weight)
+    if d.main and new_commands:
+        print(
+            f"new command(s), not in --init: {', '.join(new_commands)} "
+            f"(their entities' tokens weigh {recipe.new_weight:g} in the loss: --new-weight)",
+            file=sys.stderr,
+        )
     if recipe.refiner_only:
         if not refine:
             raise SslangError("refiner_only trains the refiner, and this model has none: set [model] refiner = 128")
@@ -933,6 +957,7 @@ def train(
                 recipe.refine_weight * refine_scale,
                 only_refiner=recipe.refiner_only,
                 find_weight=find_scale,
+                weights=None if new_weight is None else new_weight(batch.tokens)[:, 1:],
             )
         n_global = _all_sum(torch.tensor([float(n_local)], device=d.device), d).item()
         (loss_sum * (d.world / n_global)).backward()
@@ -1005,6 +1030,41 @@ def train(
     return result
 
 
+class EntityWeights:
+    """Per token, ``weight`` where it belongs to an entity of one of ``commands`` (its PART, its
+    command token and its values), 1 elsewhere: a fine-tune's lever on a command the model is learning.
+
+    >>> from sslang.language import load_language
+    >>> from sslang.tokenizer import START
+    >>> tok = load_language().tokenizer("native")
+    >>> w = EntityWeights(tok, ["make_door"], 5.0)
+    >>> wall, door = tok.command_token["make_wall"], tok.command_token["make_door"]
+    >>> w(torch.tensor([[START, PART, wall, 9, PART, door, 9, STOP]])).tolist()
+    [[1.0, 1.0, 1.0, 1.0, 5.0, 5.0, 5.0, 1.0]]
+    """
+
+    def __init__(self, tokenizer: Tokenizer, commands: Sequence[str], weight: float):
+        unknown = [c for c in commands if c not in tokenizer.command_token]
+        if unknown:
+            raise SslangError(f"no such command in the language: {', '.join(unknown)}")
+        self.ids = torch.tensor([tokenizer.command_token[c] for c in commands], dtype=torch.int64)
+        self.weight = float(weight)
+
+    def __call__(self, tokens: torch.Tensor) -> torch.Tensor:
+        """[B, T] token sequences (from START) → [B, T] float weights."""
+        b, t = tokens.shape
+        # An entity runs from its PART to the next PART or STOP; its command is the token after its
+        # PART (in the ase profile a command token is also a number, so only that place counts).
+        entity = torch.cumsum((tokens == PART) | (tokens == STOP), dim=1)
+        after_part = torch.zeros_like(tokens, dtype=torch.bool)
+        after_part[:, 1:] = tokens[:, :-1] == PART
+        new = after_part & torch.isin(tokens, self.ids.to(tokens.device))
+        hit = torch.zeros(b, t + 1, dtype=torch.bool, device=tokens.device)
+        hit.scatter_(1, torch.where(new, entity, t), new)
+        marked = hit.gather(1, entity) & (tokens != STOP) & (entity > 0)
+        return torch.ones(tokens.shape, dtype=torch.float32, device=tokens.device).masked_fill(marked, self.weight)
+
+
 class RealSlots:
     """Per slot: whether its values are real numbers, their resolution and their count (native
     profile), so that a value token's bin is a distance: the ordinal tables of the distance term
@@ -1024,6 +1084,15 @@ class RealSlots:
         for c, name in enumerate(self.commands):
             for f in tokenizer.fields[name]:
                 command[f.slot] = c
+        # Angles are periodic: 0 and 2π (and -π and π) are one yaw, so their distance wraps. A
+        # linear one pulls a field that is unsure between quarter turns to their median (an
+        # angle of 123° for a flight of stairs that climbs along 0°, 90°, 180° or 270°).
+        period = torch.zeros(tokenizer.n_slots)
+        for name in self.commands:
+            for f in tokenizer.fields[name]:
+                if f.param is not None and isinstance(f.param.type, Real) and f.param.type.unit == "rad":
+                    period[f.slot] = 2 * math.pi
+        self.period = period.to(device)
         self.resolution, self.size, self.command = res.to(device), size.to(device), command.to(device)
         self.first = torch.where(shared, table[:, 2], 0.0).float().to(device)
         self.slot_names = list(tokenizer.slot_names)  # ``make_window.width``
@@ -1039,20 +1108,27 @@ class RealSlots:
         return v.masked_fill(k >= self.size[slots][:, None], float("-inf"))
 
     def expected_distance(self, logits: torch.Tensor, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        """[N] E_p|v - v*| in each field's unit, p the model's distribution over the field's values."""
+        """[N] E_p|v - v*| in each field's unit, p the model's distribution over the field's values
+        (for an angle, the distance around the circle)."""
         p = torch.softmax(self.value_logits(logits, slots), dim=-1)
         k = torch.arange(self.width, device=p.device)[None, :]
         d = (k - (target - self.offset)[:, None]).abs().float() * self.resolution[slots][:, None]
-        return (p * d).sum(-1)
+        return (p * self._wrapped(d, slots[:, None])).sum(-1)
+
+    def _wrapped(self, d: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """Distances ``d`` >= 0 around the circle where the slot is an angle's, as they are elsewhere."""
+        period = self.period[slots].expand_as(d)
+        r = torch.remainder(d, period.clamp(min=1e-12))
+        return torch.where(period > 0, torch.minimum(r, period - r), d)
 
     def value(self, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """[N] the numbers that N real-valued target tokens stand for, in each field's unit."""
         return self.first[slots] + (target - self.offset).float() * self.resolution[slots]
 
     def argmax_error(self, logits: torch.Tensor, target: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        """[N] |argmax - v*| in each field's unit (teacher-forced)."""
+        """[N] |argmax - v*| in each field's unit (teacher-forced; for an angle, around the circle)."""
         k = self.value_logits(logits, slots).argmax(-1)
-        return (k - (target - self.offset)).abs().float() * self.resolution[slots]
+        return self._wrapped((k - (target - self.offset)).abs().float() * self.resolution[slots], slots)
 
 
 def _errors_by_field(
@@ -1090,13 +1166,16 @@ def _loss_sum(
     *,
     only_refiner: bool = False,
     find_weight: float = 1.0,
+    weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, int, torch.Tensor]:
     """The objective summed over the batch's next tokens (their cross-entropy, plus ``distance``
     times the expected distance of the real-valued ones, plus ``refine_weight`` times the refiner's
     loss summed over the batch's refiner examples, when it has them), the number of tokens, and the
     summed cross-entropy alone (detached, for the logs). ``only_refiner``: the refiner's loss summed
     over its examples, and their number (the decoder does not run). With the finder's anchors
-    (``b.find``), its loss times ``find_weight`` is added to the refiner's."""
+    (``b.find``), its loss times ``find_weight`` is added to the refiner's. ``weights`` [B, T-1]: a
+    weight per next token for its cross-entropy and distance (:class:`EntityWeights`; the logged
+    cross-entropy stays unweighted)."""
     import torch.nn.functional as F
 
     if only_refiner:
@@ -1108,12 +1187,16 @@ def _loss_sum(
             loss = loss + find_weight * refiner.find_loss(out[2], b.find)
         return loss, len(ex), loss.detach()
     logits, target, slots, valid, refined, found = _next_tokens(net, b)
-    ce = F.cross_entropy(logits[valid].float(), target[valid], reduction="sum")
-    loss = ce
+    per_token = F.cross_entropy(logits[valid].float(), target[valid], reduction="none")
+    ce = per_token.sum()
+    loss = ce if weights is None else (per_token * weights[valid]).sum()
     if distance > 0 and real is not None:
         sel = valid & real.select(slots)
         if sel.any():
-            loss = ce + distance * real.expected_distance(logits[sel], target[sel], slots[sel]).sum()
+            dist_terms = real.expected_distance(logits[sel], target[sel], slots[sel])
+            if weights is not None:
+                dist_terms = dist_terms * weights[sel]
+            loss = loss + distance * dist_terms.sum()
     if refined is not None and len(b.refine):
         refiner = _unwrap(net).refiner
         term = refiner.loss(refined, b.refine)

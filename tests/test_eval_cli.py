@@ -95,6 +95,18 @@ def test_flat_prediction_files_pair_with_ase_folders(tmp_path):
     assert s["classes"]["wall"]["f1"][i5] == 0.5 and s["classes"]["wall"]["f1"][i2] == 0.0
 
 
+def test_one_scene_folder_is_its_ground_truth_file(tmp_path):
+    """`sslang predict scene_0 -o s0.txt` then `sslang eval s0.txt scene_0`: the folder's file is the truth."""
+    gt = _ase(tmp_path / "gt", {"scene_0": GT}) / "scene_0"
+    (tmp_path / "s0.txt").write_text(SHIFTED)
+    pairs, warnings = pair_paths(tmp_path / "s0.txt", gt)
+    assert [(p.name, p.pred) for p in pairs] == [("scene_0", tmp_path / "s0.txt")] and not warnings
+    (tmp_path / "pred").mkdir()
+    (tmp_path / "pred" / "scene_0.txt").write_text(SHIFTED)
+    pairs, _ = pair_paths(tmp_path / "pred", gt)
+    assert [(p.name, p.pred) for p in pairs] == [("scene_0", tmp_path / "pred" / "scene_0.txt")]
+
+
 def test_malformed_ground_truth_is_a_located_error(tmp_path):
     (tmp_path / "gt.txt").write_text(GT + "make_door, id=1001, wall0_id=0, wall1_id=-1, position_x=abc\n")
     (tmp_path / "pred.txt").write_text(GT)

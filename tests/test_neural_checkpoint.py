@@ -96,6 +96,21 @@ def test_loading_into_an_extended_language_keeps_every_old_row(tmp_path):
     cmds = [i for i, t in enumerate(old["tokens"]) if t.startswith("cmd:")]
     mean = sd_old["decoder.token_embedding.weight"][cmds].mean(0)
     assert torch.allclose(sd_new["decoder.token_embedding.weight"][new["tokens"].index("cmd:make_stairs")], mean)
+    # A new slot starts at the mean of the old slots of its parameter name and type (position_x:
+    # the doors', windows' and boxes'), else of its type (angle_z: the boxes' yaw), else of its kind.
+    emb_old, emb_new = sd_old["decoder.slot_embedding.weight"], sd_new["decoder.slot_embedding.weight"]
+    old_names = [s["name"] for s in old["slots"]]
+
+    def started(name: str) -> torch.Tensor:
+        return emb_new[slot_names.index(name)]
+
+    like = [old_names.index(f"{c}.position_x") for c in ("make_door", "make_window", "make_bbox")]
+    assert torch.allclose(started("make_stairs.position_x"), emb_old[like].mean(0))
+    assert torch.allclose(started("make_stairs.angle_z"), emb_old[old_names.index("make_bbox.angle_z")])
+    new_fields = [s["name"] for s in new["slots"] if s["name"].startswith("make_stairs.")]
+    assert len(new_fields) == 8
+    starts = torch.stack([started(n) for n in new_fields])
+    assert len({tuple(r.tolist()) for r in starts}) >= 6  # not one mean for all of them
     # Everything else is unchanged.
     for k, v in sd_old.items():
         if "embedding" not in k and "head.4" not in k:

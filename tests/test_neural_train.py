@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import shutil
@@ -23,7 +24,7 @@ from sslang.cli.main import main as cli  # noqa: E402
 from sslang.errors import SslangError  # noqa: E402
 from sslang.neural.checkpoint import load_checkpoint, read_metadata  # noqa: E402
 from sslang.neural.data import toy_room  # noqa: E402
-from sslang.neural.train import RealSlots, recipe_from, train  # noqa: E402
+from sslang.neural.train import EntityWeights, RealSlots, recipe_from, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STAIRS = ROOT / "examples" / "stairs" / "stairs.lark"
@@ -139,6 +140,39 @@ def test_the_distance_term_knows_each_fields_bins():
     logits[0, real.offset + 4] = logits[0, real.offset + 8] = 0.0
     logits[0, real.offset + a_x.size :] = 50.0
     assert real.expected_distance(logits, target, slots).item() == pytest.approx(2 * res, rel=1e-4)
+
+
+def test_the_distance_of_an_angle_goes_around_the_circle():
+    """-π and π are one yaw: no distance. Unsure between quarter turns, a linear distance would
+    pull an angle to their median; around the circle a turn is as far as the mid-way between two."""
+    import math
+
+    tok = load_language().tokenizer("native")
+    real = RealSlots(tok)
+    yaw = next(f for f in tok.fields["make_bbox"] if f.key == "angle_z")
+    t = yaw.param.type
+
+    def token(v: float) -> int:
+        return real.offset + round((v - t.min) / t.resolution)
+
+    def distance(p: dict[float, float], v: float) -> float:
+        logits = torch.full((1, tok.vocab_size), -1e4)
+        for a, w in p.items():
+            logits[0, token(a)] = math.log(w)
+        return real.expected_distance(logits, torch.tensor([token(v)]), torch.tensor([yaw.slot])).item()
+
+    assert distance({math.pi: 1.0}, -math.pi) == pytest.approx(0.0, abs=1e-5)
+    assert distance({2 * math.pi - 0.5: 1.0}, 0.0) == pytest.approx(0.5, abs=t.resolution)
+    # A yaw whose true value is one of the four quarter turns, each as likely: the expected
+    # distance of writing a turn is no more than writing a value between two.
+    quarters = [0.0, math.pi / 2, math.pi, 3 * math.pi / 2]
+
+    def expected(v: float) -> float:
+        return sum(distance({v: 1.0}, q) for q in quarters) / 4
+
+    assert expected(0.0) <= expected(2.15) + 1e-3 and expected(math.pi / 2) <= expected(2.15) + 1e-3
+    a_x = next(f for f in tok.fields["make_wall"] if f.key == "a_x")
+    assert real.period[a_x.slot] == 0 and real.period[yaw.slot] == pytest.approx(2 * math.pi)
 
 
 def test_the_distance_term_trains_and_resumes_bit_for_bit(rooms, tmp_path):
@@ -259,17 +293,48 @@ def test_fine_tune_on_a_new_command(rooms, tmp_path):
             "4",
             "--cache-dir",
             str(rooms / "cache"),
+            "--new-weight",
+            "5",
             "-q",
         ],
     )
     assert res.exit_code == 0, res.output
+    assert "new command(s), not in --init: make_stairs" in res.output
     ck = load_checkpoint(tmp_path / "ft" / "model.safetensors")
     assert "make_stairs" in ck.language.commands
     assert ck.info["init"]["remapped"] is True and ck.info["step"] == 4
+    assert ck.info["init"]["new_commands"] == ["make_stairs"] and ck.info["train_args"]["new_weight"] == 5
     assert ck.info["validation"]["step"] == 4
     assert (tmp_path / "ft" / "curves.png").is_file()
     # The fine-tuned weights load into the stairs language as it is installed (same hash).
     assert load_checkpoint(tmp_path / "ft" / "model.safetensors", load_language([str(STAIRS)])).remapped is False
+
+
+@pytest.mark.parametrize("profile", ["native", "ase"])
+def test_entity_weights_mark_the_new_commands_entities_and_nothing_else(profile):
+    """The PART, command and value tokens of each make_stairs, in either profile (in ase a command
+    token is also a number: a value equal to it elsewhere is not marked)."""
+    from sslang.tokenizer import PART, STOP
+
+    lang = load_language([str(STAIRS)])
+    tok = lang.tokenizer(profile)
+    scene = lang.read(
+        "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+        "make_stairs, id=6000, position_x=1.0, position_y=1.0, position_z=0.0, angle_z=0.0, width=1.0, "
+        "run=3.0, rise=2.5, steps=14\n"
+        "make_wall, id=1, a_x=4.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=3.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    )
+    seq = tok.tokenize(scene.canonical(), origin=(0.0, 0.0, 0.0))
+    tokens = torch.from_numpy(seq.tokens.astype("int64"))[None]
+    w = EntityWeights(tok, ["make_stairs"], 7.0)(tokens)[0].tolist()
+    parts = [i for i, t in enumerate(seq.tokens) if t == PART] + [list(seq.tokens).index(STOP)]
+    stairs = [(a, b) for a, b in itertools.pairwise(parts) if seq.tokens[a + 1] == tok.command_token["make_stairs"]]
+    assert len(stairs) == 1
+    a, b = stairs[0]
+    assert w[a:b] == [7.0] * (b - a)
+    assert w[:a] + w[b:] == [1.0] * (len(w) - (b - a))
+    with pytest.raises(SslangError, match="no such command"):
+        EntityWeights(tok, ["make_lift"], 2.0)
 
 
 def test_a_fine_tune_can_switch_on_value_features_and_nothing_else(rooms, tmp_path):

@@ -70,6 +70,8 @@ def pair_paths(pred: str | Path, gt: str | Path) -> tuple[list[ScenePair], list[
     pred, gt = Path(pred), Path(gt)
     if not gt.exists():
         raise FileNotFoundError(f"{gt}: no such file or folder")
+    if gt.is_dir() and (gt / ASE_NAME).is_file():  # one scene folder: its ground truth file
+        gt = gt / ASE_NAME
     if gt.is_file():
         name = gt.parent.name if gt.name == ASE_NAME else gt.stem
         if pred.is_dir():
