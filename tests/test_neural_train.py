@@ -304,6 +304,8 @@ def test_fine_tune_on_a_new_command(rooms, tmp_path):
     assert "make_stairs" in ck.language.commands
     assert ck.info["init"]["remapped"] is True and ck.info["step"] == 4
     assert ck.info["init"]["new_commands"] == ["make_stairs"] and ck.info["train_args"]["new_weight"] == 5
+    info = CliRunner().invoke(cli, ["model", "info", str(tmp_path / "ft" / "model.safetensors")])
+    assert "new commands make_stairs (not in --init; their tokens weighed 5 in the loss)" in info.output
     assert ck.info["validation"]["step"] == 4
     assert (tmp_path / "ft" / "curves.png").is_file()
     # The fine-tuned weights load into the stairs language as it is installed (same hash).

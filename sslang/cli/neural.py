@@ -118,6 +118,10 @@ def info_command(checkpoint: str, as_json: bool) -> None:
     if args:
         keys = ("model", "steps", "batch_size", "lr", "warmup", "seed", "augment", "init")
         lines.append("training     " + ", ".join(f"{k}={args[k]}" for k in keys if args.get(k) not in (None, "")))
+    new = (meta.get("init") or {}).get("new_commands") or []
+    if new:
+        weight = args.get("new_weight", 1.0)
+        lines.append(f"new commands {', '.join(new)} (not in --init; their tokens weighed {weight:g} in the loss)")
     val = meta.get("validation") or {}
     if val:
         loss = val.get("val_loss", float("nan"))
