@@ -55,6 +55,20 @@ def test_the_user_extension_example_samples_its_command():
     assert flights, "the stairs sampler never placed a flight in 20 scenes"
     for s in scenes:
         assert lang.read(s.write()) == s
+    # Flights climb along each of the four quarter turns, from the middle of their bottom step's
+    # outer edge: the start lies on the edge of the flight's plan, its top at the far end.
+    turns = {round(f["angle_z"] / (math.pi / 2)) % 4 for f in flights}
+    assert len(turns) >= 3, turns
+    for s in scenes:
+        for f in s.of("make_stairs"):
+            node = compile_scene(s).nodes[f"stairs_{f['id']}"]
+            lo, hi = node.vertices.min(0), node.vertices.max(0)
+            extent = sorted(hi[:2] - lo[:2])
+            assert extent == pytest.approx([f["width"], f["run"]], abs=1e-5)
+            u = np.array([math.cos(f["angle_z"]), math.sin(f["angle_z"])])
+            start = np.array([f["position_x"], f["position_y"]])
+            mid = (lo[:2] + hi[:2]) / 2
+            assert np.allclose(start + u * f["run"] / 2, mid, atol=1e-5)
 
 
 def test_same_seed_same_scene_and_other_seeds_differ(base, full):

@@ -28,28 +28,35 @@ GEOMETRY = {"make_stairs": stairs}
 
 
 def place_stairs(draft) -> None:
-    """Reserve a footprint for one flight in the first room that has room for it."""
+    """Reserve a footprint for one flight in the first room that has room for it, climbing along
+    +x, +y, -x or -y (a quarter turn drawn per scene: which end is the top must be read off the scan)."""
     from shapely.geometry import box as rect
 
     plan, rng = draft.plan, draft.rng
     run, width = 3.0, 1.0
+    turn = int(rng.integers(4))  # 0: +x, 1: +y, 2: -x, 3: -y
+    along_x = turn % 2 == 0
+    dx, dy = (run, width) if along_x else (width, run)
     for k in rng.permutation(len(plan.rooms)):
         room = plan.rooms[k]
         x0, y0, x1, y1 = room.polygon.buffer(-0.3).bounds
-        if x1 - x0 < run or y1 - y0 < width:
+        if x1 - x0 < dx or y1 - y0 < dy:
             continue
         for _try in range(20):
-            x = float(rng.uniform(x0, x1 - run))
-            y = float(rng.uniform(y0, y1 - width))
-            footprint = rect(x, y, x + run, y + width)
+            x = float(rng.uniform(x0, x1 - dx))
+            y = float(rng.uniform(y0, y1 - dy))
+            footprint = rect(x, y, x + dx, y + dy)
             if room.polygon.contains(footprint) and plan.fits(int(k), footprint, 0.0, plan.height):
                 plan.occupy(int(k), footprint, 0.0, plan.height)
-                plan.extras["make_stairs"] = {"x": x, "y": y + width / 2, "run": run, "width": width}
+                # The flight starts at the middle of its bottom step's outer edge.
+                start = {0: (x, y + dy / 2), 1: (x + dx / 2, y), 2: (x + dx, y + dy / 2), 3: (x + dx / 2, y + dy)}
+                sx, sy = start[turn]
+                plan.extras["make_stairs"] = {"x": sx, "y": sy, "run": run, "width": width, "angle": turn * math.pi / 2}
                 return
 
 
 def emit_stairs(draft) -> None:
-    """make_stairs: the flight the plan hook placed, climbing to the ceiling along +x."""
+    """make_stairs: the flight the plan hook placed, climbing to the ceiling."""
     v = draft.plan.extras.get("make_stairs")
     if v is None:
         return
@@ -59,7 +66,7 @@ def emit_stairs(draft) -> None:
         position_x=rounded(v["x"]),
         position_y=rounded(v["y"]),
         position_z=0.0,
-        angle_z=0.0,
+        angle_z=rounded(v["angle"]),
         width=rounded(v["width"]),
         run=rounded(v["run"]),
         rise=height,
