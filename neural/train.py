@@ -751,11 +751,11 @@ def _build(recipe: Recipe, language: Language, d: _Dist) -> tuple[SceneScriptMod
     info: dict[str, Any] = {}
     if recipe.init:
         ck = load_checkpoint(recipe.init, language, profile=recipe.profile)
-        model = _grown(ck.model, recipe, language.tokenizer(recipe.profile))
+        tok = language.tokenizer(recipe.profile)
+        model = _grown(ck.model, recipe, tok)
         known = set((ck.info.get("vocabulary") or {}).get("commands", ()))
-        new = [c for c in language.tokenizer(recipe.profile).commands if c not in known]
         info = {"init": str(recipe.init), "init_step": ck.info.get("step"), "remapped": ck.remapped}
-        info["new_commands"] = new
+        info["new_commands"] = [c for c in tok.commands if c not in known]  # what a fine-tune teaches
     else:
         config = config_from_dict({**PRESETS[recipe.model].as_dict(), **recipe.model_overrides})
         model = build_model(config, language.tokenizer(recipe.profile))
@@ -1081,15 +1081,13 @@ class RealSlots:
         #: the commands, sorted, and per slot the index of its command (-1: not a field's slot)
         self.commands = sorted(tokenizer.fields)
         command = torch.full((tokenizer.n_slots,), -1, dtype=torch.int64)
-        for c, name in enumerate(self.commands):
-            for f in tokenizer.fields[name]:
-                command[f.slot] = c
         # Angles are periodic: 0 and 2π (and -π and π) are one yaw, so their distance wraps. A
         # linear one pulls a field that is unsure between quarter turns to their median (an
         # angle of 123° for a flight of stairs that climbs along 0°, 90°, 180° or 270°).
         period = torch.zeros(tokenizer.n_slots)
-        for name in self.commands:
+        for c, name in enumerate(self.commands):
             for f in tokenizer.fields[name]:
+                command[f.slot] = c
                 if f.param is not None and isinstance(f.param.type, Real) and f.param.type.unit == "rad":
                     period[f.slot] = 2 * math.pi
         self.period = period.to(device)
