@@ -21,6 +21,12 @@ Which commands it refines, and in which frame, follows from the declarations alo
   ``a`` to its ``b`` corner), else the world's axes (also for sizes along the world's axes,
   ``size_x`` and ``size_y`` with no yaw).
 
+A one-point command with a yaw of its own (a box's, a flight of stairs') also has its yaw read
+again: a head per command reads the tokens around its point in the world's frame, and says in which
+of :data:`TURN_BINS` bins (and where within it) its yaw lies, so that a decoder that writes a prior
+yaw for a command it is learning (0° for every flight, whichever way it climbs) is turned to what
+the scan shows.
+
 A command with more points (a Bezier wall: its control points need not lie on the scan) is not
 refined; nor is a one-point command with no size. With a view (``[model] view``, :mod:`neural.view`),
 a door or window (on its wall) and a wall's end (from above) are also read from a picture of the
@@ -28,8 +34,10 @@ scan's 5 cm voxels around them, by a head per command whose correction adds to t
 
 Training (``sslang train`` with ``[model] refiner = H``; ``refiner_only = true`` to train it alone
 on a frozen model) draws each true point off by a random offset in its frame (about the decoder's
-own error: :data:`JITTER`, :data:`CORNER_JITTER`), and asks for the offset back and the true sizes
-(smooth L1, metres). A head that never saw an example is never applied (:meth:`Refiner.is_trained`).
+own error: :data:`JITTER`, :data:`CORNER_JITTER`), and a yaw's frame turned by a uniform draw,
+and asks for the offset back and the true sizes (smooth L1, metres), and the true yaw (its bin's
+cross-entropy and its residual's smooth L1). A head that never saw an example is never applied
+(:meth:`Refiner.is_trained`).
 
 >>> from sslang import load_language
 >>> for r in refinables(load_language()):
@@ -42,6 +50,7 @@ make_bbox ('position_x', 'position_y', 'position_z') ('scale_x', 'scale_y', 'sca
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -64,9 +73,11 @@ _VIEWS = {"view": ELEVATION, "plan": PLAN}
 __all__ = [
     "CORNER_JITTER",
     "JITTER",
+    "TURN_BINS",
     "Refinable",
     "RefineExamples",
     "Refiner",
+    "answers",
     "examples_from_scene",
     "refinables",
     "refine_errors",
@@ -80,6 +91,9 @@ __all__ = [
 JITTER = (0.12, 0.04, 0.08)
 #: The same for a segment's endpoints (x, y, z): about the decoder's error at wall corners.
 CORNER_JITTER = (0.05, 0.05, 0.03)
+#: Bins of the refiner's yaw turn (30° each, centred on multiples of 30°: quarter turns at their
+#: centres), read as a bin and a residual within it, as detectors read a box's heading (VoteNet's 12).
+TURN_BINS = 12
 #: Axes a point's keys end with.
 _AXES = ("x", "y", "z")
 
@@ -110,7 +124,15 @@ class Refinable:
     @property
     def outputs(self) -> tuple[str, ...]:
         """What the refiner writes for it: the point's correction in the frame, then each size."""
-        return ("x", "y", "z") if self.segment else ("along", "across", "up", *self.sizes)
+        if self.segment:
+            return ("x", "y", "z")
+        return ("along", "across", "up", *self.sizes, *(("yaw",) if self.turns else ()))
+
+    @property
+    def turns(self) -> bool:
+        """One point and a yaw of its own: the refiner also reads which way it faces (a flight of
+        stairs: which end is the top), as a turn of the written yaw (:data:`TURN_BINS`)."""
+        return self.yaw is not None and not self.segment
 
 
 def _points(decl) -> dict[str, dict[str, str]]:
@@ -249,8 +271,19 @@ _TENSORS = ("scene", "command", "anchor", "angle", "target", "valid")
 
 
 def _width(commands: Sequence[Refinable]) -> int:
-    """The width of the refiner's output: 3 point corrections, then the most sizes of any command."""
+    """The width of the refiner's corrections: 3 for the point, then the most sizes of any command."""
     return 3 + max((len(r.sizes) for r in commands), default=0)
+
+
+def _turning(commands: Sequence[Refinable]) -> bool:
+    """Whether any command's yaw is read (:attr:`Refinable.turns`): then the targets have one more
+    column, the turn (rad) from the written yaw to the true one."""
+    return any(r.turns for r in commands)
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    """An angle (rad) in [-π, π)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def examples_from_scene(
@@ -263,7 +296,10 @@ def examples_from_scene(
     """Every refinable entity of ``scene`` (and every distinct endpoint of its walls). With ``rng``,
     each point is drawn off by a normal offset of ``jitter`` (m) in its frame (``CORNER_JITTER`` for
     an endpoint) and the target asks for it back (training); without, the points are as written and
-    the targets are the written sizes (what the refiner is applied to).
+    the targets are the written sizes (what the refiner is applied to). A command with a yaw of its
+    own (:attr:`Refinable.turns`) has one more target, the turn from its frame to its true yaw: in
+    training its frame is its yaw turned by a uniform draw (a decoder learning a new command writes
+    any yaw; its sizes stay those along its true axes), else 0.
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -279,14 +315,20 @@ def examples_from_scene(
     table = refinables(language)
     index = {r.command: i for i, r in enumerate(table)}
     width = _width(table)
+    columns = width + _turning(table)
     base = np.asarray(origin, dtype=np.float64)
     cmd, anchor, angle, target, valid, uses = [], [], [], [], [], []
 
     def add(i: int, point: np.ndarray, theta: float, sizes: Sequence[float], spread: Sequence[float], used) -> None:
-        t = np.zeros(width)
-        v = np.zeros(width, dtype=bool)
+        t = np.zeros(columns)
+        v = np.zeros(columns, dtype=bool)
         v[: 3 + len(sizes)] = True
         t[3 : 3 + len(sizes)] = sizes
+        if table[i].turns:
+            v[width] = True
+            if rng is not None:
+                t[width] = _wrap(float(rng.uniform(-math.pi, math.pi)))
+                theta = theta - t[width]
         p = point - base
         if rng is not None:
             off = rng.normal(0.0, 1.0, 3) * np.asarray(spread)
@@ -316,7 +358,7 @@ def examples_from_scene(
     for (i, point), used in corners.items():
         add(i, np.array(point), 0.0, (), CORNER_JITTER, used)
     order = list(range(openings, len(cmd))) + list(range(openings))  # endpoints first, as walls come first
-    return RefineExamples.from_lists(cmd, anchor, angle, target, valid, uses, width).select(order)
+    return RefineExamples.from_lists(cmd, anchor, angle, target, valid, uses, columns).select(order)
 
 
 _BANDS = 6
@@ -415,6 +457,19 @@ class Refiner(nn.Module):
                 nn.init.zeros_(head[-1].bias)
         for c in self.viewing:
             self.register_buffer(f"viewed_{c}", torch.zeros(()))
+        # The turn (``Refinable.turns``): per command with a yaw of its own, a head reading the
+        # tokens around it in the world's frame into TURN_BINS logits of its yaw and a residual
+        # (rad) within each bin.
+        self.turning = [r.command for r in commands if r.turns]
+        if self.turning:
+            self.turns = nn.ModuleDict(
+                {
+                    c: nn.Sequential(nn.Linear(3 * hidden, hidden), nn.GELU(), nn.Linear(hidden, 2 * TURN_BINS))
+                    for c in self.turning
+                }
+            )
+        for c in self.turning:
+            self.register_buffer(f"turned_{c}", torch.zeros(()))
 
     def _ran(self, flag: str, command: str) -> bool:
         """Whether the head that :meth:`_heads` marks in buffer ``flag + command`` ever trained."""
@@ -428,6 +483,41 @@ class Refiner(nn.Module):
     def is_viewed(self, command: str) -> bool:
         """Whether the view's head for ``command`` has been through training (see :meth:`forward`)."""
         return self._ran("viewed_", command)
+
+    def is_turned(self, command: str) -> bool:
+        """Whether the turn's head for ``command`` has been through training (see :meth:`turn_of`)."""
+        return self._ran("turned_", command)
+
+    @property
+    def n_turn(self) -> int:
+        """The columns :meth:`forward` adds after the corrections: the turn's logits and residuals."""
+        return 2 * TURN_BINS if self.turning else 0
+
+    def _served(self, ex: RefineExamples, names: Sequence[str]) -> torch.Tensor:
+        """Which examples are of the commands ``names`` (a bool per example)."""
+        served = torch.tensor([i for i, n in enumerate(self.names) if n in names], dtype=ex.command.dtype)
+        return torch.isin(ex.command, served.to(ex.command.device))
+
+    def turn_of(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
+        """The turn (rad, in [-π, π)) from each example's written yaw (its frame) to the yaw the
+        refiner reads, out of :meth:`forward`'s output ``pred``. The yaw read: around the likeliest
+        bin, the circular mean of it and its two neighbours (each bin's centre plus its residual),
+        weighed by their probabilities (a yaw on a bins' edge splits its probability between two
+        bins, and their mean finds the edge even where the residuals have not learned it). 0 for
+        an example of a command with no yaw or whose turn never trained."""
+        out = pred.new_zeros(len(pred))
+        if not self.turning or not len(pred):
+            return out
+        n = self.n_out
+        logits, residual = pred[:, n : n + TURN_BINS], pred[:, n + TURN_BINS : n + 2 * TURN_BINS]
+        p = logits.float().softmax(1)
+        k = p.argmax(1)
+        near = torch.remainder(k[:, None] + torch.arange(-1, 2, device=k.device), TURN_BINS)  # [E, 3]
+        angle = near.to(p.dtype) * (2.0 * math.pi / TURN_BINS) + residual.float().gather(1, near)
+        w = p.gather(1, near)
+        mean = torch.atan2((w * torch.sin(angle)).sum(1), (w * torch.cos(angle)).sum(1))
+        ready = self._served(ex, [c for c in self.turning if self.is_turned(c)])
+        return torch.where(ready, _wrap_t(mean - ex.angle.to(mean.device)).to(pred.dtype), out)
 
     def is_found(self, command: str) -> bool:
         """Whether the finder's head for ``command`` has been through training (see :meth:`find`)."""
@@ -511,14 +601,33 @@ class Refiner(nn.Module):
         voxels: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """With ``voxels`` (the batch's voxel positions [N, 3], m, the model's frame, and their scenes
-        [N]) and a view, the examples of the commands it serves also read their picture."""
+        [N]) and a view, the examples of the commands it serves also read their picture. With a turn
+        (a command with a yaw of its own), :attr:`n_turn` more columns: its logits and residuals
+        (:meth:`turn_of` reads them; 0 for the other commands)."""
         if len(ex) == 0:
-            return memory.new_zeros((0, self.n_out))
+            return memory.new_zeros((0, self.n_out + self.n_turn))
         queries = torch.stack([self.queries[name] for name in self.names])  # [Q, H]
         joined = self._read(memory, mask, positions, ex, queries, ex.command)
         out = self._heads(joined, ex, self.heads, "trained_", self.n_out)
-        if not self.viewing or voxels is None:
+        if self.viewing and voxels is not None:
+            out = self._view(out, joined, ex, voxels)
+        if not self.turning:
             return out
+        turn = out.new_zeros((len(ex), self.n_turn))
+        rows = self._served(ex, self.turning)
+        if bool(rows.any()):
+            # Read again in the world's frame: a written yaw that is a prior says nothing of the
+            # true one, and turning the tokens by it only hides the direction the scan shows.
+            sub = ex.select(rows.nonzero()[:, 0].tolist())
+            world = dataclasses.replace(sub, angle=torch.zeros_like(sub.angle))
+            seen = self._read(memory, mask, positions, world, queries, sub.command)
+            turn = _put(turn, rows, self._heads(seen, sub, self.turns, "turned_", self.n_turn))
+        return torch.cat([out, turn], 1)
+
+    def _view(
+        self, out: torch.Tensor, joined: torch.Tensor, ex: RefineExamples, voxels: tuple[torch.Tensor, torch.Tensor]
+    ) -> torch.Tensor:
+        """``out`` plus the view's heads' output for the examples of the commands it serves."""
         training = self.training and torch.is_grad_enabled()
         for name, picture in _VIEWS.items():
             served = [
@@ -551,10 +660,25 @@ class Refiner(nn.Module):
         return self._heads(self._read(memory, mask, positions, ex, queries, which), ex, self.finders, "found_", 3)
 
     def loss(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
-        """Smooth-L1 (β = 2 cm, metres) of each example's real outputs, averaged over its outputs and
-        summed over the examples."""
-        err = F.smooth_l1_loss(pred, ex.target, beta=0.02, reduction="none") * ex.valid
-        return (err.sum(1) / ex.valid.sum(1).clamp(min=1)).sum()
+        """Smooth-L1 (β = 2 cm, metres) of each example's real corrections and sizes, averaged over
+        them and summed over the examples; with a turn, plus each turning example's cross-entropy of
+        its true yaw's bin and the smooth-L1 (β = 0.02 rad) of the residual in that bin."""
+        n = self.n_out
+        valid = ex.valid[:, :n]
+        err = F.smooth_l1_loss(pred[:, :n], ex.target[:, :n], beta=0.02, reduction="none") * valid
+        loss = (err.sum(1) / valid.sum(1).clamp(min=1)).sum()
+        if not self.turning:
+            return loss
+        rows = ex.valid[:, n]
+        if not bool(rows.any()):
+            return loss
+        yaw, p = _wrap_t(ex.angle[rows] + ex.target[rows, n]), pred[rows]  # the true yaw
+        width = 2.0 * math.pi / TURN_BINS
+        k = torch.remainder(torch.round(yaw / width), TURN_BINS).long()
+        residual = _wrap_t(yaw - k.to(yaw.dtype) * width)
+        ce = F.cross_entropy(p[:, n : n + TURN_BINS], k, reduction="sum")
+        got = p[:, n + TURN_BINS :].gather(1, k[:, None])[:, 0]
+        return loss + ce + F.smooth_l1_loss(got, residual, beta=0.02, reduction="sum")
 
     def find_loss(self, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
         """The finder's loss summed over its examples: the presence's binary cross-entropy, plus the
@@ -577,6 +701,7 @@ class Refiner(nn.Module):
             "finders.": "found_",
             "find_queries.": "found_",
             "view_heads.": "viewed_",
+            "turns.": "turned_",
         }
         for k, v in own.items():
             key = prefix + k
@@ -584,7 +709,7 @@ class Refiner(nn.Module):
                 continue
             if k.startswith("queries.") and olds:
                 out[key] = torch.stack(olds).mean(0)
-            elif k.startswith(("trained_", "found_", "viewed_")):
+            elif k.startswith(("trained_", "found_", "viewed_", "turned_")):
                 out[key] = torch.zeros(())
             else:
                 out[key] = v.detach().clone()
@@ -592,6 +717,11 @@ class Refiner(nn.Module):
                 if flag is not None:  # a fresh head has not trained
                     out[prefix + flag + k.split(".")[1]] = torch.zeros(())
         return out
+
+
+def _wrap_t(angle: torch.Tensor) -> torch.Tensor:
+    """Angles (rad) in [-π, π)."""
+    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
 
 
 def _put(out: torch.Tensor, rows: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -610,22 +740,34 @@ def _clamped(value: float, t: Real) -> float:
     return float(min(max(round(value, _DIGITS), t.min), t.max))
 
 
+def _turned(yaw: float, turn: float, t: Real) -> float:
+    """``yaw`` turned by ``turn`` (rad), to 0.1 mrad, written in [0, 2π) (the synthetic data's
+    convention) where the type's range holds it (the ``angle`` type's ±2π), else in [-π, π), else
+    clamped."""
+    full = 2.0 * math.pi
+    value = (yaw + turn) % full if t.min <= 0.0 and t.max >= full else _wrap(yaw + turn)
+    return _clamped(value, t)
+
+
 def refine_scene(
     scene: Scene,
     language: Language,
     pred: torch.Tensor,
     ex: RefineExamples,
 ) -> Scene:
-    """``scene`` with the refiner's output ``pred`` [E, 3 + S] written where ``ex`` says: each point
-    moved by its correction (rotated back to the world; a wall endpoint in every wall that shares it),
-    each size replaced, to 0.1 mm and inside the declared ranges (a size at least 0.1 mm). Entities
-    that are not refinable are unchanged."""
+    """``scene`` with the refiner's answers ``pred`` (laid out as ``ex.target``: [E, 3 + S], and the
+    turn when a command has one) written where ``ex`` says: each point moved by its correction
+    (rotated back to the world; a wall endpoint in every wall that shares it), each size replaced, to
+    0.1 mm and inside the declared ranges (a size at least 0.1 mm), and a yaw turned by its turn.
+    Entities that are not refinable are unchanged."""
     table = refinables(language)
     entities = list(scene)
     p = pred.detach().double().cpu().numpy()
+    width = _width(table)
     for j, used in enumerate(ex.uses):
         r = table[int(ex.command[j])]
-        if not np.isfinite(p[j, : len(r.outputs)]).all():
+        answers = p[j, : 3 + len(r.sizes)]
+        if not np.isfinite(answers).all() or (r.turns and not np.isfinite(p[j, width])):
             continue  # a broken refiner (NaN weights) leaves the decoder's values, never NaN in a scene
         theta = float(ex.angle[j])
         c, s = math.cos(theta), math.sin(theta)
@@ -639,6 +781,8 @@ def refine_scene(
             for i, key in enumerate(r.sizes):
                 t = e.decl.params[e.decl.index(key)].type
                 changes[key] = max(_clamped(float(p[j, 3 + i]), t), min(10.0**-_DIGITS, t.max))
+            if r.turns and p[j, width] != 0.0:
+                changes[r.yaw] = _turned(float(e[r.yaw]), float(p[j, width]), e.decl.params[e.decl.index(r.yaw)].type)
             entities[k] = e.replace(**changes)
     return scene.replace(entities)
 
@@ -725,7 +869,7 @@ def refine_scenes(
             )
         parts.append(ex)
     batch = RefineExamples.concat(parts).to(memory.device)
-    pred = refiner(memory, mask, centres, batch, voxels).cpu()
+    pred = answers(refiner, refiner(memory, mask, centres, batch, voxels), batch).cpu()
     out, start = [], 0
     for scene, ex in zip(scenes, parts, strict=True):
         out.append(refine_scene(scene, language, pred[start : start + len(ex)], ex) if len(ex) else scene)
@@ -733,10 +877,19 @@ def refine_scenes(
     return out
 
 
+def answers(refiner: Refiner, pred: torch.Tensor, ex: RefineExamples) -> torch.Tensor:
+    """The refiner's output ``pred`` on ``ex`` laid out as ``ex.target``: the corrections and sizes,
+    then, with a turn, the turn it reads (:meth:`Refiner.turn_of`; 0 where its head never trained)."""
+    if not refiner.turning:
+        return pred
+    return torch.cat([pred[:, : refiner.n_out], refiner.turn_of(pred, ex)[:, None]], 1)
+
+
 def refine_errors(pred: torch.Tensor, ex: RefineExamples, table: Sequence[Refinable]) -> dict[str, dict[str, float]]:
-    """Per ``command.output``: the refiner's median absolute error (m) on examples ``ex``, beside
-    ``constant``: that of making no correction of the point, or of writing the sizes' median (the
-    error of a refiner that learned nothing).
+    """Per ``command.output``: the refiner's median absolute error (m; rad for a turn, around the
+    circle) on examples ``ex`` (``pred`` laid out as their targets: :func:`answers`), beside
+    ``constant``: that of making no correction of the point or turn, or of writing the sizes' median
+    (the error of a refiner that learned nothing).
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -753,6 +906,15 @@ def refine_errors(pred: torch.Tensor, ex: RefineExamples, table: Sequence[Refina
         if not rows.any():
             continue
         for j, name in enumerate(r.outputs):
+            if name == "yaw" and r.turns:
+                j = _width(table)
+                t, p = ex.target[rows, j], pred[rows, j]
+                out[f"{r.command}.{name}"] = {
+                    "median": round(float(_wrap_t(p - t).abs().median()), 6),
+                    "constant": round(float(t.abs().median()), 6),
+                    "values": int(rows.sum()),
+                }
+                continue
             t, p = ex.target[rows, j], pred[rows, j]
             base = t.abs() if j < 3 else (t - t.median()).abs()
             out[f"{r.command}.{name}"] = {

@@ -55,7 +55,7 @@ from .data import ORDERS, Augmentation, Batch, SceneDataset, bucket_batches, col
 from .decoder import value_table
 from .find import find_errors, finish_scenes
 from .model import PRESETS, SceneScriptModel, build_model, config_from_dict, next_token_targets, voxel_positions
-from .refine import RefineExamples, refinables, refine_errors
+from .refine import RefineExamples, answers, refinables, refine_errors
 
 __all__ = ["RECIPE_OPTIONS", "Recipe", "lr_at", "main", "recipe_from", "train"]
 
@@ -502,7 +502,7 @@ def validate(
         b = collate([dataset[i] for i in range(a, min(len(dataset), a + bs))], tok.pad, tok.pad_slot).to(device)
         logits, target, slots, valid, r, f = _next_tokens(model, b)
         if r is not None:
-            refined.append((r.cpu(), b.refine.to("cpu")))
+            refined.append((answers(model.refiner, r, b.refine).cpu(), b.refine.to("cpu")))
         if f is not None:
             found.append((f.cpu(), b.find.to("cpu")))
         total += float(torch.nn.functional.cross_entropy(logits[valid].float(), target[valid], reduction="sum"))

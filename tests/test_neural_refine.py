@@ -76,9 +76,12 @@ def test_the_targets_undo_the_training_draws():
     ex = R.examples_from_scene(scene, lang, origin, np.random.default_rng(3))
     # The walls' endpoints first, one example for the corner both walls share; then each opening and box.
     assert ex.uses == [((0, 0), (1, 0)), ((0, 1),), ((1, 1),), ((2, 0),), ((3, 0),), ((4, 0),)]
-    # The frames: endpoints in the world's; the door's wall runs along +y, the window's along +x,
-    # the box has its own yaw.
-    assert np.allclose(ex.angle.numpy(), [0.0, 0.0, 0.0, math.pi / 2, 0.0, 0.5], atol=1e-6)
+    # The frames: endpoints in the world's; the door's wall runs along +y, the window's along +x;
+    # the box's is its own yaw turned by a draw, and its last target turns it back.
+    assert np.allclose(ex.angle.numpy()[:5], [0.0, 0.0, 0.0, math.pi / 2, 0.0], atol=1e-6)
+    turn = float(ex.target[5, -1])
+    assert abs(turn) > 0.01 and math.isclose(float(ex.angle[5]) + turn, 0.5, abs_tol=1e-6)
+    assert not ex.valid[:5, -1].any() and ex.valid[5, -1]  # only the box turns
     truth = R.examples_from_scene(scene, lang, origin)
     assert not torch.allclose(ex.anchor, truth.anchor)  # drawn off
     # A refiner that answers its targets puts everything back where it was, from wherever it was drawn.
@@ -90,8 +93,10 @@ def test_the_targets_undo_the_training_draws():
         fa = [float(v) for v in a.values if isinstance(v, float)]
         fb = [float(v) for v in b.values if isinstance(v, float)]
         assert np.allclose(fa, fb, atol=1e-4)
-    # Corrections and sizes: 3 for an endpoint, 5 for a door or a window, 6 for a box.
-    assert ex.valid.sum(1).tolist() == [3, 3, 3, 5, 5, 6]
+    # Corrections and sizes: 3 for an endpoint, 5 for a door or a window, 6 and the turn for a box.
+    assert ex.valid.sum(1).tolist() == [3, 3, 3, 5, 5, 7]
+    # Without draws, nothing to turn.
+    assert torch.all(truth.target[:, -1] == 0) and torch.allclose(truth.angle[5], torch.tensor(0.5))
 
 
 def test_openings_are_attached_to_their_nearest_wall():
@@ -119,6 +124,8 @@ def _moved(scene, lang, ex, origin):
         p = ex.anchor[j].double().numpy() + np.asarray(origin)
         for k, point in used:
             entities[k] = entities[k].replace(**{key: float(v) for key, v in zip(r.points[point], p, strict=True)})
+            if r.turns:  # and its yaw the frame's
+                entities[k] = entities[k].replace(**{r.yaw: round(float(ex.angle[j]), 4)})
     return scene.replace(entities)
 
 
@@ -132,13 +139,18 @@ def test_the_refiner_sees_the_scan_in_the_entitys_frame():
     centres = torch.rand(1, 40, 3) * 6
     mask = torch.ones(1, 40, dtype=torch.bool)
     out = ref(memory, mask, centres, ex)
-    assert out.shape == (6, 6) and torch.all(out[:3, 3:] == 0) and torch.all(out[3:5, 5] == 0)  # unused: 0
+    # 3 corrections and 3 sizes, then the turn's 12 logits and 12 residuals; unused columns are 0.
+    assert out.shape == (6, 6 + 2 * R.TURN_BINS) and ref.n_turn == 2 * R.TURN_BINS
+    assert torch.all(out[:3, 3:] == 0) and torch.all(out[3:5, 5:] == 0) and torch.all(out[5, 6:] != 0)
     # Turn the whole scene, scan and entities together, about z: the answers are the same.
     yaw = 0.7
     c, s = math.cos(yaw), math.sin(yaw)
     rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     turned = dataclasses.replace(ex, anchor=ex.anchor @ rot.T, angle=ex.angle + yaw)
-    assert torch.allclose(ref(memory, mask, centres @ rot.T, turned), out, atol=1e-4)
+    again = ref(memory, mask, centres @ rot.T, turned)
+    assert torch.allclose(again[:, :6], out[:, :6], atol=1e-4)
+    # But the box's yaw is read in the world's frame: which way it faces is what the scan shows.
+    assert not torch.allclose(again[5, 6:], out[5, 6:], atol=1e-4)
     # Tokens beyond a scene's mask are never read.
     wider = torch.cat([memory, torch.randn(1, 5, 16) * 100], 1)
     where = torch.cat([centres, ex.anchor[3:4, None, :].expand(1, 5, 3)], 1)
@@ -147,6 +159,64 @@ def test_the_refiner_sees_the_scan_in_the_entitys_frame():
     # Errors per output, beside a refiner that learned nothing.
     errors = R.refine_errors(ex.target, ex, R.refinables(lang))
     assert errors["make_bbox.scale_z"] == {"median": 0.0, "constant": 0.0, "values": 1}
+    assert errors["make_bbox.yaw"] == {"median": 0.0, "constant": 0.0, "values": 1}
+    # An untrained turn head reads no turn; a trained one, the likeliest bin's centre and residual.
+    assert torch.all(R.answers(ref, out, ex)[:, -1] == 0)
+    ref.turned_make_bbox.fill_(1.0)
+    out = out.detach()
+    # A trained one: around the likeliest bin, its and its neighbours' centres plus residuals,
+    # weighed by their probabilities; on two bins' edge, the edge.
+    p = out[5, 6 : 6 + R.TURN_BINS].softmax(0)
+    k = int(p.argmax())
+    x = y = 0.0
+    for j in (k - 1, k, k + 1):
+        a = (j % R.TURN_BINS) * 2 * math.pi / R.TURN_BINS + float(out[5, 6 + R.TURN_BINS + j % R.TURN_BINS])
+        x, y = x + float(p[j % R.TURN_BINS]) * math.cos(a), y + float(p[j % R.TURN_BINS]) * math.sin(a)
+    got = float(R.answers(ref, out, ex)[5, -1])  # the turn from the box's written 0.5 rad to it
+    assert math.isclose(math.remainder(got + 0.5 - math.atan2(y, x), 2 * math.pi), 0.0, abs_tol=1e-5)
+    assert -math.pi <= got < math.pi
+    edge = out.clone()
+    edge[5, 6:] = 0.0
+    edge[5, 6 + 5] = edge[5, 6 + 6] = 10.0  # bins 150° and 180°, residuals 0
+    assert math.isclose(float(R.answers(ref, edge, ex)[5, -1]), math.radians(165) - 0.5, abs_tol=1e-4)
+
+
+def test_a_turn_is_learned_and_written():
+    """The turn's loss is least at the true yaw's bin and residual (the box's 0.5 rad, whatever
+    frame the draw gave it), and refine_scene turns the yaw, written in [0, 2π)."""
+    lang = load_language()
+    scene = lang.read(SCENE)
+    ex = R.examples_from_scene(scene, lang, rng=np.random.default_rng(5))
+    ref = R.Refiner(16, R.refinables(lang), hidden=32)
+    width = 2 * math.pi / R.TURN_BINS
+    k = round(0.5 / width) % R.TURN_BINS
+    n = ref.n_out
+
+    def pred(bin_: int, residual: float) -> torch.Tensor:
+        p = torch.zeros(len(ex), n + ref.n_turn)
+        p[:, :n] = ex.target[:, :n]
+        p[5, n + bin_] = 20.0
+        p[5, n + R.TURN_BINS + bin_] = residual
+        return p
+
+    right = 0.5 - k * width
+    best = float(ref.loss(pred(k, right), ex))
+    assert best < 1e-3
+    assert float(ref.loss(pred((k + 3) % R.TURN_BINS, right), ex)) > 10
+    assert float(ref.loss(pred(k, right + 0.2), ex)) > best + 0.1
+    # A trained head's turn, written: the frame's yaw turned back to the box's 0.5 rad.
+    ref.turned_make_bbox.fill_(1.0)
+    answered = R.answers(ref, pred(k, right), ex)
+    moved = scene.replace([*list(scene)[:4], scene[4].replace(angle_z=round(float(ex.angle[5]), 4))])
+    assert math.isclose(R.refine_scene(moved, lang, answered, ex)[4]["angle_z"], 0.5, abs_tol=2e-4)
+    # A turned yaw is written in [0, 2π).
+    full = 2 * math.pi
+    for yaw, turn, want in ((6.2, 0.5, 6.7 - full), (0.2, -0.5, full - 0.3), (-3.0, 0.5, full - 2.5)):
+        at = scene.replace([*list(scene)[:4], scene[4].replace(angle_z=yaw)])
+        ex0 = R.examples_from_scene(at, lang)
+        a = ex0.target.clone()
+        a[5, -1] = turn
+        assert math.isclose(R.refine_scene(at, lang, a, ex0)[4]["angle_z"], want, abs_tol=1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -256,6 +326,14 @@ def test_a_refiner_loads_into_a_language_with_a_new_command_by_name(tmp_path):
     )
     assert torch.allclose(r.queries["make_pillar"], mean)
     assert r.is_trained("make_door") and not r.is_trained("make_pillar") and not r.is_trained("make_bbox")
+    # A file from before the refiner read yaws (no turn heads) loads, its turn untrained and unused.
+    state = {k: v for k, v in model.state_dict().items() if ".turns." not in k and "turned_" not in k}
+    older = build_model(dataclasses.replace(PRESETS["tiny"], refiner=32), lang.tokenizer("native"))
+    older.load_state_dict(older.refiner.complete_state(state), strict=True)
+    assert older.refiner.turning == ["make_bbox"] and not older.refiner.is_turned("make_bbox")
+    # A new command with a yaw gets a turn head of its own, fresh and untrained.
+    stairs = load_checkpoint(path, load_language([str(STAIRS)])).model.refiner
+    assert stairs.turning == ["make_bbox", "make_stairs"] and not stairs.is_turned("make_stairs")
 
 
 def test_training_the_refiner_alone_resumes_bit_for_bit(rooms, tmp_path):
@@ -301,3 +379,5 @@ def test_predict_refines_unless_told_not_to(tmp_path):
     assert [e.command for e in plain] == [e.command for e in refined]
     changed = [a.command for a, b in zip(plain, refined, strict=True) if a != b]
     assert changed and set(changed) == {"make_bbox"}
+    # Their yaws stay: the turn's head never trained.
+    assert all(a["angle_z"] == b["angle_z"] for a, b in zip(plain, refined, strict=True) if a.command == "make_bbox")

@@ -14,7 +14,7 @@ from sslang.cli import main
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
-from sslang.neural.checkpoint import read_metadata, save_checkpoint  # noqa: E402
+from sslang.neural.checkpoint import load_checkpoint, read_metadata, save_checkpoint  # noqa: E402
 from sslang.neural.data import toy_room  # noqa: E402
 from sslang.neural.model import build_model  # noqa: E402
 from sslang.neural.train import recipe_from, train  # noqa: E402
@@ -54,6 +54,8 @@ def test_finetune_a_new_command_then_predict_it(tmp_path):
             "val_fraction": 0.01,  # one scene held out (the lowest name hash)
             "ckpt_every": 100,
             "cache_dir": str(tmp_path / "cache"),
+            # A refiner: the flight's point, sizes and yaw get heads of their own with no code.
+            "model_overrides": {"refiner": 32, "refiner_neighbours": 8},
         }
     )
     train(recipe, progress=False)
@@ -61,6 +63,9 @@ def test_finetune_a_new_command_then_predict_it(tmp_path):
     meta = read_metadata(tuned)
     assert meta["language"]["hash"] == lang.hash  # the checkpoint now speaks the extended language
     assert "cmd:make_stairs" in meta["vocabulary"]["tokens"]
+    refiner = load_checkpoint(tuned).model.refiner
+    assert refiner.is_trained("make_stairs") and refiner.is_turned("make_stairs")
+    assert not refiner.is_turned("make_bbox")  # no boxes in the data: its turn is never applied
 
     out = tmp_path / "pred.txt"
     r = CliRunner().invoke(

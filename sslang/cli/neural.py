@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import click
 
@@ -149,6 +150,12 @@ def info_command(checkpoint: str, as_json: bool) -> None:
             # error of not correcting (a point) or of writing the median (a size).
             lines.append("  refiner      median error per output, from points drawn off as in training:")
             for name, f in refined.items():
+                if name.endswith(".yaw"):  # a turn, in radians: said in degrees
+                    lines.append(
+                        f"    {name:<22} {math.degrees(f['median']):.1f}° (unturned: "
+                        f"{math.degrees(f['constant']):.1f}°; {f['values']} values)"
+                    )
+                    continue
                 lines.append(
                     f"    {name:<22} {f['median']:.3f} m (uncorrected or the median: {f['constant']:.3f}; "
                     f"{f['values']} values)"
