@@ -649,7 +649,7 @@ def plot_curves(run: Path) -> Path | None:
             ax4.axhline(val[-1][1][k]["constant"], ls=":", color=line.get_color())
         ax4.set_yscale("log")
         ax4.set_xlabel("step")
-        ax4.set_ylabel("refiner: median error (m); dotted: the median's")
+        ax4.set_ylabel("refiner: median error (m; a yaw's rad); dotted: the median's")
         if ax4.get_lines():
             ax4.legend(fontsize=7)
     fig.tight_layout()
