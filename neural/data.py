@@ -74,6 +74,23 @@ def cache_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sslang"
 
 
+def _folders_holding(root: Path, name: str) -> list[Path]:
+    """The folders under ``root`` that hold a file ``name``, sorted, following links to folders (a
+    subset of a dataset made of links to its scenes), each real folder once (a link back up is not
+    walked again)."""
+    seen: set[str] = set()
+    out = []
+    for here, dirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(here)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        if name in files:
+            out.append(Path(here))
+    return sorted(out)
+
+
 def find_scene_folders(roots: Sequence[str | Path]) -> list[Path]:
     """Scene folders (holding both the language file and the points) under each root, sorted.
 
@@ -84,7 +101,7 @@ def find_scene_folders(roots: Sequence[str | Path]) -> list[Path]:
         root = Path(r)
         if not root.is_dir():
             raise SslangError(f"{root}: not a folder")
-        found = [root] if (root / LANGUAGE_FILE).is_file() else sorted(p.parent for p in root.rglob(LANGUAGE_FILE))
+        found = [root] if (root / LANGUAGE_FILE).is_file() else _folders_holding(root, LANGUAGE_FILE)
         found = [p for p in found if (p / POINTS_FILE).is_file() or (p / "semidense_points.csv").is_file()]
         if not found:
             raise SslangError(f"{root}: no scene folders ({LANGUAGE_FILE} with {POINTS_FILE})")

@@ -66,3 +66,24 @@ def test_tiny_overfits_four_scenes(tmp_path):
         assert len(p.scene) == len(truth) == len(p.entity_logprobs)
         for a, b in zip(p.scene.of("make_wall"), truth.of("make_wall"), strict=True):
             assert abs(a["b_x"] - b["b_x"]) <= 0.026 and abs(a["b_y"] - b["b_y"]) <= 0.026
+
+
+def test_scene_folders_are_found_through_links(tmp_path):
+    """A subset of a dataset made of links to its scenes is a dataset; a link back up is not walked
+    twice (each real scene folder once); a folder with no scene is an error naming it."""
+    from sslang.errors import SslangError
+
+    data = tmp_path / "data"
+    for k in range(3):
+        toy_room(data / f"scene_{k}", 4.0, 3.0, seed=k)
+    subset = tmp_path / "subset"
+    subset.mkdir()
+    for k in (0, 2):
+        (subset / f"scene_{k}").symlink_to(data / f"scene_{k}", target_is_directory=True)
+    assert find_scene_folders([subset]) == [subset / "scene_0", subset / "scene_2"]
+    (subset / "up").symlink_to(tmp_path, target_is_directory=True)  # a cycle, and the third scene
+    found = find_scene_folders([subset])
+    assert len(found) == 3 and {p.resolve() for p in found} == {(data / f"scene_{k}").resolve() for k in range(3)}
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SslangError, match="empty: no scene folders"):
+        find_scene_folders([tmp_path / "empty"])
