@@ -381,3 +381,21 @@ def test_predict_refines_unless_told_not_to(tmp_path):
     assert changed and set(changed) == {"make_bbox"}
     # Their yaws stay: the turn's head never trained.
     assert all(a["angle_z"] == b["angle_z"] for a, b in zip(plain, refined, strict=True) if a.command == "make_bbox")
+
+
+def test_model_info_says_a_yaws_error_in_degrees(tmp_path):
+    from click.testing import CliRunner
+
+    from sslang.cli import main
+
+    lang = load_language()
+    model = build_model(dataclasses.replace(PRESETS["tiny"], refiner=32), lang.tokenizer("native"))
+    errors = {
+        "make_bbox.width": {"median": 0.021, "constant": 0.3, "values": 5},
+        "make_bbox.yaw": {"median": math.radians(1.5), "constant": math.radians(90.0), "values": 5},
+    }
+    path = save_checkpoint(tmp_path / "m.safetensors", model, lang, step=3, validation={"val_refine_error": errors})
+    r = CliRunner().invoke(main, ["model", "info", str(path)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert "make_bbox.yaw          1.5° (unturned: 90.0°; 5 values)" in r.output
+    assert "make_bbox.width        0.021 m" in r.output
