@@ -281,8 +281,9 @@ def _turning(commands: Sequence[Refinable]) -> bool:
     return any(r.turns for r in commands)
 
 
-def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
-    """An angle (rad) in [-π, π)."""
+def _wrap(angle):
+    """An angle (rad; a float, an array or a tensor: ``%`` is the floored remainder in all three) in
+    [-π, π)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -327,7 +328,7 @@ def examples_from_scene(
         if table[i].turns:
             v[width] = True
             if rng is not None:
-                t[width] = _wrap(float(rng.uniform(-math.pi, math.pi)))
+                t[width] = rng.uniform(-math.pi, math.pi)
                 theta = theta - t[width]
         p = point - base
         if rng is not None:
@@ -517,7 +518,7 @@ class Refiner(nn.Module):
         w = p.gather(1, near)
         mean = torch.atan2((w * torch.sin(angle)).sum(1), (w * torch.cos(angle)).sum(1))
         ready = self._served(ex, [c for c in self.turning if self.is_turned(c)])
-        return torch.where(ready, _wrap_t(mean - ex.angle.to(mean.device)).to(pred.dtype), out)
+        return torch.where(ready, _wrap(mean - ex.angle.to(mean.device)).to(pred.dtype), out)
 
     def is_found(self, command: str) -> bool:
         """Whether the finder's head for ``command`` has been through training (see :meth:`find`)."""
@@ -531,11 +532,13 @@ class Refiner(nn.Module):
         ex: RefineExamples,
         queries: torch.Tensor,
         which: torch.Tensor,
+        own: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The tokens around each example's anchor, in its frame, pooled by its query
         (``queries[which[e]]``, queries [Q, H]): attention pooling, a max-pool and the query itself →
         [E, 3H]. Out of training, examples at the same anchor in the same frame (the finder asks for
-        each of its commands at every anchor) read the tokens once."""
+        each of its commands at every anchor) read the tokens once. ``own``: :meth:`_own` of
+        ``memory``, when a caller reads the same tokens twice."""
         n = len(ex)
         b, m = mask.shape
         scene, anchor, angle, inv = ex.scene, ex.anchor, ex.angle, None
@@ -554,12 +557,9 @@ class Refiner(nn.Module):
         rel = positions.reshape(b * m, 3)[flat] - anchor[:, None, :]
         c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]
         local = torch.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
-        # The first layer on [features, offsets] is split: its features' part is computed once per
-        # token, not once per (example, neighbour).
         first = self.token[0]
-        d = memory.shape[-1]
-        own = F.linear(self.norm(memory).reshape(b * m, d), first.weight[:, :d])
-        h = own[flat] + F.linear(_offset_features(local), first.weight[:, d:], first.bias)
+        own = self._own(memory) if own is None else own
+        h = own[flat] + F.linear(_offset_features(local), first.weight[:, memory.shape[-1] :], first.bias)
         h = self.token[1:](h)  # [U, K, H]
         real = torch.isfinite(dist)
         u, hd = len(h), h.shape[-1] // self.n_heads
@@ -573,6 +573,13 @@ class Refiner(nn.Module):
         pooled = torch.einsum("uqkh,ukhd->uqhd", w, h.view(u, k, self.n_heads, hd)).reshape(u, len(q), -1)
         at = torch.arange(n) if inv is None else inv
         return torch.cat([pooled[at, which], peak[at], queries[which]], -1)
+
+    def _own(self, memory: torch.Tensor) -> torch.Tensor:
+        """[B·M, H] the features' part of the tokens' first layer. The first layer on [features,
+        offsets] is split: its features' part is computed once per token, not once per (example,
+        neighbour)."""
+        d = memory.shape[-1]
+        return F.linear(self.norm(memory).reshape(-1, d), self.token[0].weight[:, :d])
 
     def _heads(
         self, joined: torch.Tensor, ex: RefineExamples, heads: nn.ModuleDict, flag: str, width: int
@@ -607,7 +614,8 @@ class Refiner(nn.Module):
         if len(ex) == 0:
             return memory.new_zeros((0, self.n_out + self.n_turn))
         queries = torch.stack([self.queries[name] for name in self.names])  # [Q, H]
-        joined = self._read(memory, mask, positions, ex, queries, ex.command)
+        own = self._own(memory)
+        joined = self._read(memory, mask, positions, ex, queries, ex.command, own)
         out = self._heads(joined, ex, self.heads, "trained_", self.n_out)
         if self.viewing and voxels is not None:
             out = self._view(out, joined, ex, voxels)
@@ -620,7 +628,7 @@ class Refiner(nn.Module):
             # true one, and turning the tokens by it only hides the direction the scan shows.
             sub = ex.select(rows.nonzero()[:, 0].tolist())
             world = dataclasses.replace(sub, angle=torch.zeros_like(sub.angle))
-            seen = self._read(memory, mask, positions, world, queries, sub.command)
+            seen = self._read(memory, mask, positions, world, queries, sub.command, own)
             turn = _put(turn, rows, self._heads(seen, sub, self.turns, "turned_", self.n_turn))
         return torch.cat([out, turn], 1)
 
@@ -630,12 +638,9 @@ class Refiner(nn.Module):
         """``out`` plus the view's heads' output for the examples of the commands it serves."""
         training = self.training and torch.is_grad_enabled()
         for name, picture in _VIEWS.items():
-            served = [
-                i
-                for i, n in enumerate(self.names)
-                if self.viewing.get(n) == picture and (training or self.is_viewed(n))
-            ]
-            rows = torch.isin(ex.command, torch.tensor(served, dtype=ex.command.dtype, device=ex.command.device))
+            rows = self._served(
+                ex, [n for n in self.names if self.viewing.get(n) == picture and (training or self.is_viewed(n))]
+            )
             if not bool(rows.any()):
                 continue
             sub = ex.select(rows.nonzero()[:, 0].tolist())
@@ -672,10 +677,10 @@ class Refiner(nn.Module):
         rows = ex.valid[:, n]
         if not bool(rows.any()):
             return loss
-        yaw, p = _wrap_t(ex.angle[rows] + ex.target[rows, n]), pred[rows]  # the true yaw
+        yaw, p = _wrap(ex.angle[rows] + ex.target[rows, n]), pred[rows]  # the true yaw
         width = 2.0 * math.pi / TURN_BINS
         k = torch.remainder(torch.round(yaw / width), TURN_BINS).long()
-        residual = _wrap_t(yaw - k.to(yaw.dtype) * width)
+        residual = _wrap(yaw - k.to(yaw.dtype) * width)
         ce = F.cross_entropy(p[:, n : n + TURN_BINS], k, reduction="sum")
         got = p[:, n + TURN_BINS :].gather(1, k[:, None])[:, 0]
         return loss + ce + F.smooth_l1_loss(got, residual, beta=0.02, reduction="sum")
@@ -717,11 +722,6 @@ class Refiner(nn.Module):
                 if flag is not None:  # a fresh head has not trained
                     out[prefix + flag + k.split(".")[1]] = torch.zeros(())
         return out
-
-
-def _wrap_t(angle: torch.Tensor) -> torch.Tensor:
-    """Angles (rad) in [-π, π)."""
-    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
 
 
 def _put(out: torch.Tensor, rows: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -901,16 +901,16 @@ def refine_errors(pred: torch.Tensor, ex: RefineExamples, table: Sequence[Refina
     {'median': 0.0, 'constant': 0.0, 'values': 1}
     """
     out: dict[str, dict[str, float]] = {}
+    turn = _width(table)  # the turn's column, for a command that has one
     for i, r in enumerate(table):
         rows = ex.command == i
         if not rows.any():
             continue
         for j, name in enumerate(r.outputs):
             if name == "yaw" and r.turns:
-                j = _width(table)
-                t, p = ex.target[rows, j], pred[rows, j]
+                t, p = ex.target[rows, turn], pred[rows, turn]
                 out[f"{r.command}.{name}"] = {
-                    "median": round(float(_wrap_t(p - t).abs().median()), 6),
+                    "median": round(float(_wrap(p - t).abs().median()), 6),
                     "constant": round(float(t.abs().median()), 6),
                     "values": int(rows.sum()),
                 }
