@@ -746,6 +746,19 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     return grown
 
 
+def _check_init_extensions(init: str, language: Language) -> None:
+    """A fine-tune keeps every command its --init knows: an extension of the checkpoint left out of
+    --ext is refused, naming it and the files its declarations came from."""
+    rec = read_metadata(init).get("language", {})
+    missing = [e for e in rec.get("extensions", ()) if e not in language.extensions]
+    if missing:
+        files = sorted({f["name"] for f in rec.get("fragments", ()) if f.get("extension") in missing})
+        raise SslangError(
+            f"{init}: trained with the extension(s) {', '.join(missing)} ({', '.join(files)}): "
+            "select them with --ext as well (a fine-tune keeps every command of its --init)"
+        )
+
+
 def _build(recipe: Recipe, language: Language, d: _Dist) -> tuple[SceneScriptModel, dict[str, Any]]:
     torch.manual_seed(recipe.seed)
     info: dict[str, Any] = {}
@@ -787,6 +800,8 @@ def train(
     if recipe.distance_loss > 0 and not bool((real.size > 0).any()):
         raise SslangError(f"distance_loss needs real-valued value tokens; the {recipe.profile} profile has none")
     # The recipe is checked before RUN/ is made: a refused run leaves nothing behind.
+    if recipe.init:
+        _check_init_extensions(recipe.init, language)
     if d.main:
         _prepare_run(out, resume, force)
     _barrier(d)

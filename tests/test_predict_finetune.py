@@ -10,6 +10,7 @@ from click.testing import CliRunner
 
 from sslang import load_language
 from sslang.cli import main
+from sslang.errors import SslangError
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
@@ -97,3 +98,10 @@ def test_finetune_a_new_command_then_predict_it(tmp_path):
         catch_exceptions=False,
     )
     assert r.exit_code == 0, r.output
+
+    # A second fine-tune from it must keep make_stairs: leaving out its extension is refused before
+    # the run folder is made, naming the extension and its file.
+    again = dict(recipe.as_dict(), init=str(tuned), out=str(tmp_path / "again"), ext=[])
+    with pytest.raises(SslangError, match=r"trained with the extension\(s\) stairs \(.*stairs\.lark\): select"):
+        train(recipe_from(overrides=again), progress=False)
+    assert not (tmp_path / "again").exists()
