@@ -43,6 +43,7 @@ from sslang.decoding import GREEDY, Sampling, StreamItem, decode_stream
 from sslang.errors import SslangError
 from sslang.language import Language
 from sslang.scene import Scene
+from sslang.values import Ref
 from sslang.voxels import VOXEL_SIZE, Voxels, voxelize
 
 from .checkpoint import load_checkpoint
@@ -50,7 +51,7 @@ from .find import finish_scenes
 from .model import DRAFT, SceneScriptModel, VoxelBatch, voxel_positions
 from .quantize import quantize_int8
 
-__all__ = ["Prediction", "Predictor", "voxel_batch"]
+__all__ = ["Prediction", "Predictor", "restore_prefix", "voxel_batch"]
 
 
 @dataclass
@@ -100,9 +101,9 @@ class Predictor:
         refine: bool = True,
         find: bool = True,
     ):
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        if int8 and self.device.type != "cpu":
-            raise SslangError(f"int8 weights are for decoding on the CPU (torch's int8 kernel), not on {self.device}")
+        if int8 and device is not None and str(device).split(":")[0] != "cpu":
+            raise SslangError(f"int8 weights are for decoding on the CPU (torch's int8 kernel), not on {device}")
+        self.device = _device(device)
         self.model = model.to(self.device).eval()
         #: the decoder's linear layers hold int8 weights (:mod:`sslang.neural.quantize`)
         self.int8 = int8
@@ -226,6 +227,11 @@ class Predictor:
                 scenes, logprobs = self._finish(
                     dec.scenes, dec.entity_logprobs, encoded, [v.origin for v in voxels], dec.prefix_entities, batch
                 )
+                if prefixes is not None:
+                    scenes = [
+                        scene if q is None else restore_prefix(scene, dec.prefix_entities[i], q)
+                        for i, (scene, q) in enumerate(zip(scenes, prefixes[a : a + batch_size], strict=True))
+                    ]
                 for i, v in enumerate(voxels):
                     lp = np.asarray(dec.token_logprobs[i], dtype=np.float64)
                     mean = float(lp.sum() / max(1, len(lp) - 1))
@@ -315,6 +321,7 @@ class Predictor:
         cap = min(int(cap), self.model.config.max_length, self.automaton.max_length)
         voxels: dict[int, Voxels] = {}  # of the scenes in flight only: a long stream holds no more
         encodings: dict[int, tuple[torch.Tensor, ...]] = {}  # the same, for the refiner
+        given: dict[int, Scene] = {}  # the same: their prefixes, in target order
 
         def stream() -> Iterator[StreamItem]:
             for k, item in enumerate(items):
@@ -324,10 +331,12 @@ class Predictor:
                 if self.refine:  # encoded here, once, for the row and for the refiner
                     encodings[k] = self.model.encode(payload, centres=True)
                     payload = encodings[k][:2]
+                if prefix is not None:
+                    given[k] = self.in_target_order(prefix)
                 yield StreamItem(
                     payload=payload,
                     origin=tuple(float(x) for x in v.origin),
-                    prefix=None if prefix is None else self.in_target_order(prefix),
+                    prefix=given.get(k),
                     seed=seed + k,
                 )
 
@@ -341,6 +350,8 @@ class Predictor:
             [scene], [logprobs] = self._finish(
                 dec.scenes, dec.entity_logprobs, encoded, [v.origin], dec.prefix_entities, one
             )
+            if k in given:
+                scene = restore_prefix(scene, dec.prefix_entities[0], given.pop(k))
             yield (
                 k,
                 Prediction(
@@ -353,6 +364,72 @@ class Predictor:
                     dec.prefix_entities[0],
                 ),
             )
+
+
+def _device(name: Any) -> torch.device:
+    """A torch device this torch can use, or an SslangError saying why not."""
+    try:
+        dev = torch.device(name) if name is not None else torch.device("cpu")
+    except (RuntimeError, TypeError) as e:
+        raise SslangError(f"--device {name}: not a torch device ({str(e).splitlines()[0]})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SslangError(f"--device {name}: this torch ({torch.__version__}) has no CUDA device")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise SslangError(f"--device {name}: this torch ({torch.__version__}) has no MPS device")
+    return dev
+
+
+def restore_prefix(scene: Scene, count: int, prefix: Scene) -> Scene:
+    """``scene``, whose first ``count`` entities were decoded from ``prefix`` (in the model's target
+    order), with those entities exactly as the user wrote them: their values (not the tokens'
+    5 cm grid) and their ids. What was decoded after them names them by those ids, and a decoded
+    entity whose id a prefix entity of its command holds takes a free one.
+
+    >>> from sslang import load_language
+    >>> lang = load_language()
+    >>> known = lang.read("make_wall, id=10, a_x=0.012, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, "
+    ...                   "height=2.5, thickness=0.0")
+    >>> decoded = lang.read(
+    ...     "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\\n"
+    ...     "make_wall, id=1, a_x=4.0, a_y=0.0, a_z=0.0, b_x=4.0, b_y=3.0, b_z=0.0, height=2.5, thickness=0.0\\n"
+    ...     "make_door, id=1000, wall0_id=0, wall1_id=-1, position_x=2.0, position_y=0.0, position_z=1.0, "
+    ...     "width=0.9, height=2.0")
+    >>> out = restore_prefix(decoded, 1, known)
+    >>> [(e.id, e["a_x"]) for e in out.entities[:2]], out.entities[2]["wall0_id"]
+    ([(10, 0.012), (1, 4.0)], 10)
+    """
+    if count == 0:
+        return scene
+    given = list(prefix.entities[:count])
+    decoded = list(scene.entities)
+    ids: dict[tuple[str, int], int] = {}  # (command, decoded id) -> id in the output
+    held: dict[str, set[int]] = {}
+    for g, e in zip(given, decoded[:count], strict=True):
+        ids[(e.command, e.id)] = g.id
+        held.setdefault(g.command, set()).add(g.id)
+    rest = decoded[count:]
+    taken = {c: set(v) for c, v in held.items()}
+    for e in rest:
+        if e.id not in held.get(e.command, ()):
+            taken.setdefault(e.command, set()).add(e.id)
+    for e in rest:
+        if e.id in held.get(e.command, ()):
+            new = max(taken[e.command]) + 1
+            taken[e.command].add(new)
+            ids[(e.command, e.id)] = new
+    out = list(given)
+    for e in rest:
+        changes: dict[str, object] = {}
+        if (e.command, e.id) in ids:
+            changes["id"] = ids[(e.command, e.id)]
+        for param in e.decl.params:
+            t = param.type
+            if isinstance(t, Ref):
+                v = e[param.key]
+                if v != t.none and (t.command, v) in ids:
+                    changes[param.key] = ids[(t.command, v)]
+        out.append(e.replace(**changes) if changes else e)
+    return scene.replace(out)
 
 
 def _cloud_and_prefix(item: np.ndarray | tuple[np.ndarray, Scene | None]) -> tuple[np.ndarray, Scene | None]:

@@ -73,6 +73,7 @@ _VIEWS = {"view": ELEVATION, "plan": PLAN}
 __all__ = [
     "CORNER_JITTER",
     "JITTER",
+    "PARTNER",
     "TURN_BINS",
     "Refinable",
     "RefineExamples",
@@ -91,6 +92,9 @@ __all__ = [
 JITTER = (0.12, 0.04, 0.08)
 #: The same for a segment's endpoints (x, y, z): about the decoder's error at wall corners.
 CORNER_JITTER = (0.05, 0.05, 0.03)
+#: An opening's second host (a door's ``wall1_id``: the other side of a partition) lies within this
+#: (m) of it in plan, or it names none (synthetic ground truth: 0.084 m at most, 249 openings).
+PARTNER = 0.3
 #: Bins of the refiner's yaw turn (30° each, centred on multiples of 30°: quarter turns at their
 #: centres), read as a bin and a residual within it, as detectors read a box's heading (VoteNet's 12).
 TURN_BINS = 12
@@ -799,8 +803,9 @@ def rehost(scene: Scene, language: Language, keep: int = 0) -> Scene:
     :func:`refinables`) attached to the nearest entity of its host's command, in plan, where the one
     it names is farther by more than 1 cm (or missing). The decoder names a wall far from the
     opening for one opening in ten; its frame, its cut and its score all follow that wall. A
-    second reference to the new host (``wall1_id``) takes the old one. The first ``keep`` entities
-    (a given prefix) stay as they are.
+    second reference to the new host (``wall1_id``) takes the old one, and a second reference to
+    a host farther than :data:`PARTNER` names none. The first ``keep`` entities (a given prefix)
+    stay as they are.
 
     >>> from sslang import load_language
     >>> lang = load_language()
@@ -810,6 +815,9 @@ def rehost(scene: Scene, language: Language, keep: int = 0) -> Scene:
     ...               "position_y=0.0, position_z=1.0, width=0.9, height=2.0")
     >>> rehost(s, lang)[2]["wall0_id"]
     0
+    >>> far = s.replace([*s.entities[:2], s[2].replace(wall0_id=0, wall1_id=1)])  # wall 1 is 3 m off
+    >>> rehost(far, lang)[2]["wall1_id"]
+    -1
     """
     table = {r.command: r for r in refinables(language) if r.host is not None and not r.segment}
     if not any(e.command in table for e in scene):
@@ -829,13 +837,24 @@ def rehost(scene: Scene, language: Language, keep: int = 0) -> Scene:
             continue
         named = next((d for i, d in hosts if i == e[key]), math.inf)
         best, dist = min(hosts, key=lambda h: h[1])
+        changes: dict[str, object] = {}
         if dist < named - 0.01:
-            changes = {key: best}
+            changes[key] = best
             # A second reference to the new host (a door's wall1_id, the partition's other side)
             # takes the old one: the opening keeps naming both walls.
             for q in e.decl.params:
                 if q.key != key and isinstance(q.type, Ref) and q.type.command == command and e[q.key] == best:
                     changes[q.key] = e[key]
+        # A second host farther than PARTNER is not the partition's other side: none. (The decoder,
+        # or the swap above, names one metres away for a third of the openings that name two.)
+        far = dict(hosts)
+        for q in e.decl.params:
+            t = q.type
+            if q.key != key and isinstance(t, Ref) and t.command == command and t.none is not None:
+                named2 = changes.get(q.key, e[q.key])
+                if named2 != t.none and far.get(named2, math.inf) > PARTNER:
+                    changes[q.key] = t.none
+        if changes:
             entities[k] = e.replace(**changes)
     return scene.replace(entities)
 

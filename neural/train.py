@@ -190,8 +190,14 @@ RECIPE_OPTIONS: list[tuple[str, str, type, bool, str]] = [
 ]
 
 
-def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Recipe:
+def recipe_from(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None, *, resume: bool = False
+) -> Recipe:
     """A Recipe from a TOML/JSON file (or a preset name given as ``path``) and flag overrides.
+
+    ``resume``: the recipe recorded in the run folder (``out``'s state checkpoint) is the base, and
+    only what the file or the flags set changes it, so ``--resume`` continues the run that was
+    started, preset and schedule included.
 
     Unknown keys, values of the wrong type and values out of range are an SslangError naming the
     key, located (``FILE:LINE:COL: error: ...``) when the file set it. A ``[model]`` table in the file
@@ -240,6 +246,12 @@ def recipe_from(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         data[k] = list(v) if isinstance(v, tuple) else v
         src.flags.add(k)
     kinds = {f.name: str(f.type) for f in dataclasses.fields(Recipe)}
+    if resume and data.get("out"):
+        state = Path(data["out"]) / STATE_FILE
+        if state.is_file():
+            recorded = read_metadata(state).get("train_args") or {}
+            # --stop-at is this invocation's: a resume without it finishes the schedule.
+            data = {**{k: v for k, v in recorded.items() if k in kinds and k != "stop_at"}, **data}
     unknown = sorted(set(data) - set(kinds))
     if unknown:
         raise SslangError(
@@ -746,6 +758,12 @@ def _grown(model: SceneScriptModel, recipe: Recipe, tok: Tokenizer) -> SceneScri
     return grown
 
 
+def _config_diff(old: Any, new: Any) -> str:
+    """The fields two model configs differ in, ``name old -> new``."""
+    a, b = old.as_dict(), new.as_dict()
+    return ", ".join(f"{k} {a.get(k)} -> {b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k))
+
+
 def _check_init_extensions(init: str, language: Language) -> None:
     """A fine-tune keeps every command its --init knows: an extension of the checkpoint left out of
     --ext is refused, naming it and the files its declarations came from."""
@@ -887,6 +905,11 @@ def train(
     history: dict[str, Any] = {}
     if resume:
         ck = load_checkpoint(out / STATE_FILE, language, profile=recipe.profile)
+        if ck.model.config != model.config:
+            raise SslangError(
+                f"{out}: its run trained another model ({_config_diff(ck.model.config, model.config)}); "
+                "--resume continues that run: leave out what changes the model, or start over with --force"
+            )
         model.load_state_dict(ck.model.state_dict())
         _load_optimizer(opt, params, ck.extra_tensors)
         step, epoch, position = (int(ck.info["step"]), int(ck.info["epoch"]), int(ck.info["position"]))
@@ -903,6 +926,10 @@ def train(
     data_info = _data_hashes(recipe.data, train_folders)
     writer = _tensorboard(out, recipe, d)
     end = recipe.stop_at or recipe.steps  # the last step this process runs
+    if step > end:
+        raise SslangError(f"{out}: the run is at step {step}, past the {end} asked for (--steps, --stop-at)")
+    if resume and step == end and d.main:
+        print(f"{out}: the run is at step {step} already: nothing to train", file=sys.stderr)
     bar = None
     if progress and d.main:
         from tqdm import tqdm
@@ -1308,7 +1335,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = vars(_parser().parse_args(argv))
     config, resume, force, quiet = args.pop("config"), args.pop("resume"), args.pop("force"), args.pop("quiet")
     try:
-        recipe = recipe_from(config, args)
+        recipe = recipe_from(config, args, resume=resume)
         train(recipe, resume=resume, force=force, progress=not quiet)
     except SslangError as e:
         print(str(e), file=sys.stderr)  # as sslang train prints it

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -241,7 +242,10 @@ def read_points(path: str | Path, *, confidence: Confidence | None = Confidence(
 
 def load_points(path: str | Path) -> np.ndarray:
     """A point cloud as an (N, 3) float array: PLY, XYZ (text), NPZ, or CSV / CSV.GZ with
-    ``px_world, py_world, pz_world`` columns (all points, no confidence filter).
+    ``px_world, py_world, pz_world`` columns (all points, no confidence filter). Text rows and NPZ
+    arrays need at least 3 columns; any after x y z (colours, normals) are dropped. An empty cloud
+    is an empty array (the caller says whether that will do); anything else that is not a cloud is
+    an :class:`SslangError` naming the file.
 
     >>> import tempfile, pathlib
     >>> p = pathlib.Path(tempfile.mkdtemp()) / "c.csv"
@@ -254,22 +258,57 @@ def load_points(path: str | Path) -> np.ndarray:
     try:
         if name.endswith((".csv", ".csv.gz")):
             c = _columns(path, ("px_world", "py_world", "pz_world"))
-            pts = np.c_[c["px_world"], c["py_world"], c["pz_world"]]
-        elif name.endswith(".ply"):
-            import trimesh
-
-            pts = np.asarray(trimesh.load(path, process=False).vertices)
-        elif name.endswith(".npz"):
-            with np.load(path) as z:
-                key = next((k for k in ("points", "xyz", "pts") if k in z), None) or next(
-                    k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3
-                )
-                pts = np.asarray(z[key])[:, :3]
+            return np.c_[c["px_world"], c["py_world"], c["pz_world"]].astype(np.float64)
+        if name.endswith(".ply"):
+            return _ply_vertices(path)
+        if name.endswith(".npz"):
+            key, table = _npz_array(path)
+            what = f"its array {key!r} has"
         else:
-            pts = np.loadtxt(path, ndmin=2)[:, :3]
-    except (OSError, ValueError, StopIteration, KeyError, SslangError) as e:
+            with warnings.catch_warnings():
+                # an empty file is an empty cloud, which the caller reports in its own words
+                warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
+                table = np.loadtxt(path, ndmin=2)
+            what = "its rows have"
+    except (OSError, ValueError, KeyError, SslangError) as e:
         raise SslangError(f"{path}: cannot read a point cloud ({e})") from e
-    return np.asarray(pts, dtype=float).reshape(-1, 3)
+    # rows of x y z and whatever follows (colours, normals): a flat reshape would scramble them
+    if table.size == 0:
+        return np.zeros((0, 3))
+    if table.ndim != 2 or table.shape[1] < 3:
+        has = f"{table.shape[1]} columns" if table.ndim == 2 else f"shape {table.shape}"
+        raise SslangError(f"{path}: a point cloud needs 3 columns (x y z); {what} {has}")
+    if not (np.issubdtype(table.dtype, np.integer) or np.issubdtype(table.dtype, np.floating)):
+        raise SslangError(f"{path}: a point cloud needs numbers; {what} {table.dtype} values")
+    return table[:, :3].astype(np.float64)
+
+
+def _ply_vertices(path: Path) -> np.ndarray:
+    import trimesh
+
+    loaded = trimesh.load(path, process=False)
+    if isinstance(loaded, trimesh.Scene):  # what trimesh makes of a PLY without vertices, or of several parts
+        parts = [np.asarray(g.vertices) for g in loaded.geometry.values() if hasattr(g, "vertices")]
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
+    return np.asarray(loaded.vertices)
+
+
+def _npz_array(path: Path) -> tuple[str, np.ndarray]:
+    """The points array of an NPZ archive (``points``, ``xyz``, ``pts``, or the first (N, 3+) one)."""
+    try:
+        z = np.load(path)
+    except ValueError:  # numpy's word for it (pickled data, load it unsafely) would mislead
+        raise SslangError("not an .npz archive") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise SslangError("a .npy array, not an .npz archive")
+    with z:
+        key = next((k for k in ("points", "xyz", "pts") if k in z), None)
+        if key is None:
+            key = next((k for k in z.files if z[k].ndim == 2 and z[k].shape[1] >= 3), None)
+        if key is None:
+            has = ", ".join(f"{k} {z[k].shape}" for k in z.files) or "none"
+            raise SslangError(f"no array points, xyz or pts, nor any of shape (N, 3); arrays: {has}")
+        return key, np.asarray(z[key])
 
 
 # -- trajectory -----------------------------------------------------------------------

@@ -65,9 +65,34 @@ def test_usage_errors_exit_2():
     assert run("tokenize", str(GOLDEN / "base.ssl"), "--profile", "bpe").exit_code == 2
 
 
-def test_unknown_extension_exits_1():
+def test_an_extension_that_names_nothing_is_a_usage_error(tmp_path):
     r = run("check", "--ext", "prm", str(GOLDEN / "base.ssl"))
-    assert r.exit_code == 1 and "did you mean 'prim'" in r.stderr
+    assert r.exit_code == 2 and "did you mean 'prim'" in r.stderr
+    r = run("commands", "--ext", "foo")
+    assert r.exit_code == 2 and "unknown extension 'foo'" in r.stderr
+    r = run("check", "--ext", "prim", "--ext", str(tmp_path / "nope.lark"), str(GOLDEN / "base.ssl"))
+    assert r.exit_code == 2 and "extension file not found" in r.stderr
+    # an extension that exists but whose declarations are invalid is bad input
+    (tmp_path / "bad.lark").write_text("%extend command: make_x\nmake_x: nonsense\n")
+    assert run("commands", "--ext", str(tmp_path / "bad.lark")).exit_code == 1
+
+
+def test_an_input_that_does_not_exist_is_a_usage_error(tmp_path):
+    missing = str(tmp_path / "nonexist.ssl")
+    for args in (["fmt", missing], ["tokenize", missing], ["compile", missing, "-o", str(tmp_path / "x.glb")]):
+        r = run(*args)
+        assert r.exit_code == 2 and f"{missing}: No such file or directory" in r.stderr, args
+    r = run("fmt", str(tmp_path))
+    assert r.exit_code == 1 and "Is a directory" in r.stderr  # there, but not a scene file
+
+
+def test_check_of_a_folder_without_scene_files_is_an_error(tmp_path):
+    (tmp_path / "notes.md").write_text("not a scene")
+    r = run("check", str(tmp_path))
+    assert r.exit_code == 1 and f"{tmp_path}: no scene files (*.ssl, *.txt) in the folder" in r.stderr
+    assert "ok" not in r.stderr
+    r = run("check", str(GOLDEN / "base.ssl"), str(tmp_path))
+    assert r.exit_code == 1
 
 
 def test_fmt_prints_canonical_text():

@@ -219,7 +219,7 @@ def test_non_utf8_stdin_is_read_as_bytes() -> None:
 
 def test_detokenize_of_a_missing_file_or_a_folder(tmp_path: Path) -> None:
     r = run("detokenize", str(tmp_path / "nope.json"))
-    assert r.exit_code == 1 and "nope.json: No such file or directory" in r.stderr
+    assert r.exit_code == 2 and "nope.json: No such file or directory" in r.stderr  # a usage error
     r = run("detokenize", str(tmp_path))
     assert r.exit_code == 1 and "Is a directory" in r.stderr
     (tmp_path / "t.json").write_text('{"tokens": "abc", "origin": 5}')

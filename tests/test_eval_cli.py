@@ -57,6 +57,13 @@ def test_at_reports_a_threshold_outside_the_average(tmp_path):
     assert run(*args, "--at", "0").exit_code == 2
 
 
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "NaN"])
+def test_at_refuses_a_distance_that_is_not_finite(tmp_path, value):
+    (tmp_path / "gt.txt").write_text(GT)
+    r = run("eval", str(tmp_path / "gt.txt"), str(tmp_path / "gt.txt"), "--at", value)
+    assert r.exit_code == 2 and "--at" in r.output and "F1 @" not in r.output
+
+
 def _ase(root: Path, scenes: dict[str, str | None]) -> Path:
     for name, text in scenes.items():
         if text is not None:
@@ -115,9 +122,35 @@ def test_malformed_ground_truth_is_a_located_error(tmp_path):
     assert f"{tmp_path / 'gt.txt'}:5:" in r.stderr and "Traceback" not in r.output
 
 
-def test_missing_ground_truth_exits_1(tmp_path):
+def test_missing_ground_truth_exits_2(tmp_path):
+    (tmp_path / "p.txt").write_text(GT)
     r = run("eval", str(tmp_path / "p.txt"), str(tmp_path / "nothing"))
-    assert r.exit_code == 1 and "no such file or folder" in r.stderr
+    assert r.exit_code == 2 and f"{tmp_path / 'nothing'}: no such file or folder" in r.stderr
+
+
+def test_a_prediction_path_that_cannot_hold_the_predictions_is_an_error(tmp_path):
+    """Missing predictions count as empty scene by scene; a PRED that is missing, of the wrong form,
+    or without a single one of GT's scenes is a mistake, not a score of 0."""
+    gt = _ase(tmp_path / "gt", {"s0": GT, "s1": GT})
+    (tmp_path / "gt.txt").write_text(GT)
+    (tmp_path / "empty").mkdir()
+    r = run("eval", str(tmp_path / "nothing.txt"), str(gt))
+    assert r.exit_code == 2 and f"{tmp_path / 'nothing.txt'}: no such file or folder" in r.stderr
+    assert run("eval", str(tmp_path / "nothing.txt"), str(tmp_path / "gt.txt")).exit_code == 2
+    r = run("eval", str(gt / "s0" / "ase_scene_language.txt"), str(gt))  # a file against a folder of scenes
+    assert r.exit_code == 2 and "is a folder of scenes" in r.stderr and "F1" not in r.stdout
+    for g in (gt, tmp_path / "gt.txt", gt / "s0"):
+        r = run("eval", str(tmp_path / "empty"), str(g))
+        assert r.exit_code == 1 and "no prediction for any of the" in r.stderr and "F1" not in r.stdout
+    # What stays legitimate: one scene folder against one scene, a flat folder against one scene,
+    # a file against one scene folder, and a folder that misses some scenes (with a warning).
+    pred = _ase(tmp_path / "pred", {"s0": SHIFTED})
+    for p, g in ((pred / "s0", gt / "s0"), (pred, gt / "s0"), (pred / "s0" / "ase_scene_language.txt", gt / "s0")):
+        r = run("eval", str(p), str(g), "--json")
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.stdout)["layout"]["mean"]["avg_f1"] > 0.5 and not json.loads(r.stdout)["warnings"]
+    r = run("eval", str(pred), str(gt), "--json")
+    assert r.exit_code == 0 and "s1: prediction missing: scored as empty" in r.stderr
 
 
 def test_lenient_keeps_the_good_lines_of_a_prediction(tmp_path):

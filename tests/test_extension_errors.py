@@ -139,7 +139,7 @@ def test_a_lark_that_is_not_utf8_is_located(tmp_path):
 @pytest.mark.parametrize("name", ["x" * 300, "x" * 300 + ".lark", "a/" + "y" * 300 + ".lark", "bad name!"])
 def test_absurd_extension_names_are_messages(name):
     r = run("check", "--ext", name, ROOT / "tests" / "golden" / "base.ssl")
-    assert r.exit_code == 1
+    assert r.exit_code == 2  # names no extension: a usage error
     assert "Traceback" not in r.output
     assert "extension" in r.stderr
 

@@ -109,10 +109,18 @@ def test_openings_are_attached_to_their_nearest_wall():
     fixed = R.rehost(wrong, lang)
     assert fixed[2]["wall0_id"] == 0 and list(fixed)[3:] == list(wrong)[3:]
     assert R.rehost(wrong, lang, keep=3)[2]["wall0_id"] == 1
-    # Through a partition: naming the far wall first and the near one second, the two swap.
+    # Naming the far wall first and the near one second, the two swap; wall 1 is 2 m off the door,
+    # not the other side of a partition, so the door names none second.
     pair = lang.read(SCENE.replace("wall0_id=0, wall1_id=-1, position_x=1.0", "wall0_id=1, wall1_id=0, position_x=1.0"))
     door = R.rehost(pair, lang)[2]
-    assert (door["wall0_id"], door["wall1_id"]) == (0, 1)
+    assert (door["wall0_id"], door["wall1_id"]) == (0, -1)
+    # Through a partition (wall 2, 0.15 m behind wall 0), the swap keeps both walls.
+    behind = "make_wall, id=2, a_x=0.85, a_y=1.0, a_z=0.0, b_x=0.85, b_y=5.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    pair = lang.read(
+        behind + SCENE.replace("wall0_id=0, wall1_id=-1, position_x=1.0", "wall0_id=2, wall1_id=0, position_x=1.0")
+    )
+    door = R.rehost(pair, lang)[3]
+    assert (door["wall0_id"], door["wall1_id"]) == (0, 2)
 
 
 def _moved(scene, lang, ex, origin):

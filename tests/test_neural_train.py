@@ -257,6 +257,29 @@ def test_the_run_folder_is_never_overwritten_silently(rooms, tmp_path):
     assert bad.exit_code == 1 and "not a readable safetensors file" in bad.output
 
 
+def test_resume_continues_the_recorded_run(rooms, tmp_path):
+    # sslang train --data D --out RUN --resume, with none of the first command's flags: the preset and
+    # the schedule are the run's, and it ends where the run never stopped would.
+    runner = CliRunner()
+    common = ["--data", str(rooms / "data"), "--cache-dir", str(rooms / "cache"), "-q"]
+    first = ["--config", "tiny", "--steps", "6", "--warmup", "2", "--val-fraction", "0", "--ckpt-every", "2"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert runner.invoke(cli, ["train", *common, *first, "--out", str(whole)]).exit_code == 0
+    res = runner.invoke(cli, ["train", *common, *first, "--stop-at", "4", "--out", str(cut)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(cli, ["train", "--data", str(rooms / "data"), "--out", str(cut), "--resume", "-q"])
+    assert res.exit_code == 0, res.output
+    assert read_metadata(cut / "model.safetensors")["step"] == 6
+    a, b = _weights(whole / "model.safetensors"), _weights(cut / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # Another model is refused by what differs; a schedule the run is already past is refused.
+    res = runner.invoke(cli, ["train", "--config", "small", "--out", str(cut), "--resume", *common])
+    assert res.exit_code == 1 and "its run trained another model (" in res.output and "d_model" in res.output
+    assert "Traceback" not in res.output
+    res = runner.invoke(cli, ["train", "--steps", "3", "--out", str(cut), "--resume", *common])
+    assert res.exit_code == 1 and "the run is at step 6, past the 3 asked for" in res.output
+
+
 def test_fine_tune_on_a_new_command(rooms, tmp_path):
     """The stairs example: a base model, then `--init base --ext stairs.lark --data data-with-stairs`."""
     train(_recipe(rooms, tmp_path / "base", steps=4, augment="none"), progress=False)

@@ -183,7 +183,7 @@ def test_inputs_that_are_not_clouds(tiny_ckpt, tmp_path):
     r = run("predict", tmp_path / "empty", "-o", tmp_path / "o", "--model", tiny_ckpt)
     assert r.exit_code == 1 and "neither a scene folder" in r.output
     r = run("predict", tmp_path / "missing", "-o", tmp_path / "o", "--model", tiny_ckpt)
-    assert r.exit_code == 1 and "no such file" in r.output
+    assert r.exit_code == 2 and "missing: no such file or folder" in r.output  # a usage error
     r = run("predict", tmp_path / "empty", "-o", tmp_path / "o", "--model", tmp_path / "scene.ssl")
     assert r.exit_code == 1 and "Traceback" not in r.output
 
@@ -219,6 +219,15 @@ def test_sampling_options(tiny_ckpt, scenes, tmp_path):
     assert a.exit_code == 0, a.output
     assert a.stdout == b.stdout  # seeded
     assert "best of 2 samples" in a.stdout
+    # --temperature 0 is greedy: --samples with it is refused, not dropped without a word
+    r = run("predict", scenes / "room_a", "-o", "-", "--model", tiny_ckpt, "--temperature", "0", "--samples", "2")
+    assert r.exit_code == 2 and "--temperature 0 is greedy" in r.output
+    # This model never ends a scene: the cap does, and the user is told the scene may be incomplete.
+    assert "warning: cut at 80 tokens" in a.stderr
+    r = run("predict", scenes / "room_a", "-o", "-", "--model", tiny_ckpt, "--device", "cuda:7", "-q")
+    assert r.exit_code == 1 and "--device cuda:7: " in r.output and "Traceback" not in r.output
+    r = run("predict", scenes / "room_a", "-o", "-", "--model", tiny_ckpt, "--device", "bogus", "-q")
+    assert r.exit_code == 1 and "--device bogus: not a torch device" in r.output
 
 
 def test_find_sources_names_collisions(tmp_path):
@@ -352,6 +361,39 @@ def test_prefix_completes_the_known_walls(tiny_ckpt, scenes, tmp_path):
     assert len(pred) > len(known)
     for a, b in zip(pred.of("make_wall")[: len(known)], known, strict=True):
         assert all(abs(a[k] - b[k]) <= 0.05 for k in ("a_x", "a_y", "b_x", "b_y"))  # within a resolution step
+    # The known entities come back as written, ids and values (not the tokens' 5 cm grid); what is
+    # decoded after them names them by those ids, and takes ids of its own.
+    odd = tmp_path / "odd.ssl"
+    odd.write_text(known.replace([w.replace(id=w.id + 10, a_x=w["a_x"] + 0.0123) for w in known.entities]).write())
+    r = run(*args, "--force", "--prefix", odd)
+    assert r.exit_code == 0, r.output
+    pred, mine = lang.read_file(out), lang.read_file(odd)
+    assert [(e.command, e.values) for e in pred.entities[: len(mine)]] == [(e.command, e.values) for e in mine]
+    walls_out = [e.id for e in pred.of("make_wall")]
+    assert len(set(walls_out)) == len(walls_out)
+    for e in pred:
+        if e.command in ("make_door", "make_window"):
+            assert e["wall0_id"] in walls_out
+    # The --prefix file is never written over, even with --force; nor a scene folder's ground truth.
+    r = run(
+        "predict",
+        scenes / "room_a",
+        "-o",
+        odd,
+        "--model",
+        tiny_ckpt,
+        "--max-tokens",
+        "60",
+        "-q",
+        "--force",
+        "--prefix",
+        odd,
+    )
+    assert r.exit_code == 1 and "refusing to overwrite the input" in r.output
+    assert lang.read_file(odd).write() == mine.write()
+    truth = scenes / "room_a" / "ase_scene_language.txt"
+    r = run("predict", scenes / "room_a", "-o", truth, "--model", tiny_ckpt, "--max-tokens", "60", "-q", "--force")
+    assert r.exit_code == 1 and "refusing to overwrite the input" in r.output
     # a folder of <scene>.txt prefixes; a scene without one is an error naming it
     folder = tmp_path / "known"
     folder.mkdir()

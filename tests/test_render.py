@@ -118,3 +118,81 @@ def test_3d_view_shows_what_hangs_on_a_wall(tmp_path):
     px = _pixels(png)[..., :3]
     red = (px[..., 0] > 0.4) & (px[..., 1] < 0.25) & (px[..., 2] < 0.25)
     assert red.sum() > 3000
+
+
+def test_cli_render_output_must_be_a_picture_file(tmp_path):
+    r = CliRunner()
+    res = r.invoke(main, ["render", str(ROOT / "examples" / "apartment.ssl"), "-o", str(tmp_path / "plan")])
+    assert res.exit_code == 2, res.output
+    assert "unknown picture type '' (use .png, .svg, .pdf" in res.stderr and "tmp" not in res.stderr
+    assert not list(tmp_path.iterdir())
+    res = r.invoke(main, ["render", str(ROOT / "examples" / "apartment.ssl"), "-o", str(tmp_path / "plan.txt")])
+    assert res.exit_code == 1 and "refusing to write a picture over a scene file name" in res.stderr
+
+
+DEGENERATE = (
+    "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=0.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    "make_wall, id=1, a_x=0.0, a_y=0.0, a_z=0.0, b_x=3.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+)
+
+
+@pytest.mark.parametrize("view", ["plan", "3d"])
+def test_cli_render_warns_about_degenerate_entities_and_strict_fails_in_every_view(tmp_path, view):
+    scene = tmp_path / "degen.ssl"
+    scene.write_text(DEGENERATE)
+    r = CliRunner()
+    res = r.invoke(main, ["render", str(scene), "--view", view, "-o", str(tmp_path / "a.png")])
+    assert res.exit_code == 0, res.output
+    assert "degen.ssl:1:49: warning: wall_0: zero-length wall" in res.stderr
+    res = r.invoke(main, ["render", str(scene), "--view", view, "-o", str(tmp_path / "b.png"), "--strict"])
+    assert res.exit_code == 1, res.output
+    assert "degen.ssl:1:49: error: wall_0: zero-length wall" in res.stderr and not (tmp_path / "b.png").exists()
+
+
+def test_cli_render_strict_covers_the_compared_scene_and_scene_folders(tmp_path):
+    from sslang.synth.dataset import scene_dir, synthesize
+
+    scene = tmp_path / "degen.ssl"
+    scene.write_text(DEGENERATE)
+    r = CliRunner()
+    apt = str(ROOT / "examples" / "apartment.ssl")
+    res = r.invoke(main, ["render", apt, "--compare", str(scene), "-o", str(tmp_path / "c.png"), "--strict"])
+    assert res.exit_code == 1 and "degen.ssl:1:49: error" in res.stderr
+    data = tmp_path / "d"
+    synthesize(data, 1, seed=2, points=False, progress=False)
+    folder = scene_dir(data, 0)
+    (folder / "ase_scene_language.txt").write_text(DEGENERATE)
+    res = r.invoke(main, ["render", str(folder), "-o", str(tmp_path / "f.png")])
+    assert res.exit_code == 0 and "warning: wall_0: zero-length wall" in res.stderr
+    res = r.invoke(main, ["render", str(folder), "-o", str(tmp_path / "g.png"), "--strict"])
+    assert res.exit_code == 1 and "error: wall_0: zero-length wall" in res.stderr
+
+
+@pytest.mark.parametrize("view", ["plan", "3d"])
+@pytest.mark.parametrize("thickness", ["nan", "-1", "0"])
+def test_cli_render_refuses_a_bad_thickness_in_every_view(tmp_path, view, thickness):
+    apt = str(ROOT / "examples" / "apartment.ssl")
+    args = ["render", apt, "--view", view, "--thickness", thickness, "-o", str(tmp_path / "p.png")]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 2 and "'default_thickness' must be > 0" in res.stderr
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_cli_render_says_which_options_the_plan_does_not_draw(tmp_path):
+    apt = str(ROOT / "examples" / "apartment.ssl")
+    r = CliRunner()
+    res = r.invoke(main, ["render", "--help"])
+    for opt in ("--no-leaves", "--no-panes", "--slabs"):
+        assert "3d view only" in res.output.split(opt, 1)[1].split("--", 1)[0], opt
+    for opt in ("--thickness", "--bboxes"):  # the plan draws walls and boxes with them
+        assert "3d view only" not in res.output.split(opt, 1)[1].split("--", 1)[0], opt
+    res = r.invoke(main, ["render", apt, "--thickness", "0.5", "--slabs", "-o", str(tmp_path / "p.png")])
+    assert res.exit_code == 0 and "warning: --slabs: 3d view only" in res.stderr
+    res = r.invoke(main, ["render", apt, "-o", str(tmp_path / "thin.png")])
+    assert res.exit_code == 0
+    thin, thick = (tmp_path / "thin.png").read_bytes(), (tmp_path / "p.png").read_bytes()
+    assert thin != thick  # 0.5 m walls are drawn thicker than the default 0.1 m
+    res = r.invoke(main, ["render", apt, "--view", "3d", "--slabs", "-o", str(tmp_path / "v.png")])
+    assert res.exit_code == 0 and "3d view only" not in res.stderr
+    res = r.invoke(main, ["render", apt, "--view", "3d", "--points", apt, "-o", str(tmp_path / "w.png")])
+    assert res.exit_code == 2 and "draw on floor plans only" in res.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,8 @@ from sslang.cli import main
 from sslang.synth.stats import dataset_stats, format_table
 from sslang.synth.walk import RGB_AXIS, _device_quaternions
 from sslang.trajectory import Trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # A 5 m × 4 m room, 3 m high, walls clockwise seen from above (as ASE writes them); an exterior
 # door 1.2 m × 2.0 m in the south wall (y = 0) and a window 1.5 m × 1.2 m in the north wall.
@@ -160,8 +163,50 @@ def test_cli_stats_json_plots_and_errors(tmp_path):
     res = r.invoke(main, ["stats", str(folder), "--plots", str(tmp_path / "fig")])
     assert res.exit_code == 1 and "not empty" in res.output
     res = r.invoke(main, ["stats", str(tmp_path / "nowhere")])
+    assert res.exit_code == 2 and "nowhere: no such file or folder" in res.output
+    res = r.invoke(main, ["stats", str(folder / "ase_scene_language.txt")])
     assert res.exit_code == 1 and "not a folder" in res.output
     empty = tmp_path / "empty"
     empty.mkdir()
     res = r.invoke(main, ["stats", str(empty)])
     assert res.exit_code == 1 and "no scene folders" in res.output
+
+
+PILLAR = "make_pillar, id=4000, shape=round, position_x=1.0, position_y=1.0, position_z=0.0, width=0.3, height=2.5\n"
+
+
+def test_cli_stats_reads_scenes_with_ext(tmp_path):
+    folder = _folder(tmp_path)
+    with (folder / "ase_scene_language.txt").open("a") as f:
+        f.write(PILLAR)  # an extension's command, no "# ext:" comment, no manifest
+    r = CliRunner()
+    res = r.invoke(main, ["stats", str(folder)])
+    assert res.exit_code == 1 and "unknown command 'make_pillar'" in res.output and "--ext pillar" in res.output
+    res = r.invoke(main, ["stats", str(folder), "--ext", "pillar", "--json", "--plots", str(tmp_path / "fig")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["data"]["stats"]["walls per scene"]["median"] == 4
+    assert (tmp_path / "fig" / "density_maps.png").is_file()
+    res = r.invoke(main, ["stats", str(folder)])  # --ext does not outlive its command
+    assert res.exit_code == 1
+    assert r.invoke(main, ["stats", str(folder), "--ext", "pilar"]).exit_code == 2
+
+
+def test_cli_scan_takes_ext_and_lists_every_style(tmp_path):
+    from sslang.synth.styles import STYLES
+
+    stairs = ROOT / "examples" / "stairs"
+    folder = _folder(tmp_path, traj=_straight_walk(seconds=1.0))
+    text = (stairs / "house.ssl").read_text().replace("# ext: stairs.lark", f"# ext: {stairs / 'stairs.lark'}")
+    (folder / "ase_scene_language.txt").write_text(text)
+    r = CliRunner()
+    # the comment names the extension: data, whose Python runs only on the user's word
+    res = r.invoke(main, ["scan", str(folder), "--out", str(tmp_path / "a")])
+    assert res.exit_code == 1 and f"pass --ext {stairs / 'stairs.lark'}" in res.output
+    res = r.invoke(main, ["scan", str(folder), "--out", str(tmp_path / "a"), "--ext", str(stairs / "stairs.lark")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "a" / "semidense_points.csv.gz").is_file()
+    assert r.invoke(main, ["scan", str(tmp_path / "nowhere"), "--out", str(tmp_path / "b")]).exit_code == 2
+    help_text = r.invoke(main, ["scan", "--help"]).output
+    assert "[" + "|".join(STYLES) + "]" in help_text and "--ext" in help_text
+    res = r.invoke(main, ["scan", str(folder), "--out", str(tmp_path / "b"), "--style", "bogus"])
+    assert res.exit_code == 2 and "'ase-v2'" in res.output

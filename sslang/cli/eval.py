@@ -2,17 +2,48 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
 
 from ..errors import SslangError
 from ..output import OutputError, check_folder
-from .inputs import ext_option, fail, language_of, trust_pragmas
+from .inputs import USAGE, ext_option, fail, language_of, require_paths, trust_pragmas
 
 __all__ = ["eval_command"]
 
 _MAX_WARNINGS = 20
+
+
+def _finite(ctx: click.Context, param: click.Parameter, values: tuple[float, ...]) -> tuple[float, ...]:
+    # FloatRange lets nan and inf through (no comparison with them is true): neither is a distance
+    for v in values:
+        if not math.isfinite(v):
+            raise click.BadParameter(f"{v} is not a finite distance in cm")
+    return values
+
+
+def _prediction_path(pred: str, gt: str) -> str:
+    """PRED as the pairing reads it, after refusing a PRED that cannot hold GT's predictions: a file
+    against a folder of scenes (exit 2), a folder with no prediction for any GT scene (exit 1).
+    Predictions missing for some of GT's scenes count as empty; for all of them, PRED is wrong."""
+    from ..metrics.pairing import ASE_NAME, pair_paths
+
+    p, g = Path(pred), Path(gt)
+    one_scene = g.is_file() or (g / ASE_NAME).is_file()
+    if not one_scene and not p.is_dir():
+        fail(f"{pred}: not a folder, but the ground truth {gt} is a folder of scenes (PRED must be one too)", USAGE)
+    pairs, _ = pair_paths(p, g)
+    if one_scene and p.is_dir() and pairs[0].pred is None and (p / ASE_NAME).is_file():
+        return str(p / ASE_NAME)  # one scene folder against one scene (`eval pred/scene_0 gt/scene_0`)
+    if pairs and all(pair.pred is None for pair in pairs):
+        k = pairs[0].name if one_scene else "<scene>"
+        fail(
+            f"{pred}: no prediction for any of the {len(pairs)} ground-truth scene(s) of {gt} "
+            f"(looked for {p / k / ASE_NAME}, {p / k}.txt, {p / k}.ssl)"
+        )
+    return pred
 
 
 @click.command("eval")
@@ -40,6 +71,7 @@ _MAX_WARNINGS = 20
     "--at",
     "extra_cm",
     type=click.FloatRange(min=0, min_open=True),
+    callback=_finite,
     multiple=True,
     metavar="CM",
     help="Also report layout F1 at this distance (cm; repeatable), e.g. --at 20, outside the paper's average F1.",
@@ -80,7 +112,9 @@ def eval_command(
     Folders: GT/<scene>/ase_scene_language.txt (ASE) or GT/<scene>.txt; the
     prediction of <scene> is PRED/<scene>/ase_scene_language.txt, PRED/<scene>.txt
     or PRED/<scene>.ssl. Missing, empty or unreadable predictions count as empty
-    (with a warning); invalid or missing ground truth is an error (exit 1).
+    (with a warning), but a PRED folder without any of GT's scenes is an error;
+    so is invalid ground truth (exit 1). A PRED or GT that does not exist, or a
+    PRED file against a GT folder of scenes, is a usage error (exit 2).
 
     \b
     Examples:
@@ -92,6 +126,8 @@ def eval_command(
     from ..metrics.pairing import evaluate_paths
     from ..metrics.report import format_report, to_json
 
+    require_paths(pred, gt)
+    pred = _prediction_path(pred, gt)
     if plots_dir is not None and not force and Path(plots_dir).is_dir() and any(Path(plots_dir).iterdir()):
         fail(f"{plots_dir} is not empty; figures there would be overwritten (use --force)")
     if plots_dir is not None:

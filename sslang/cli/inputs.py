@@ -13,6 +13,7 @@ from typing import NoReturn
 
 import click
 
+from ..catalog import is_path_extension
 from ..errors import Diagnostic, SceneError, SslangError
 from ..language import (
     Language,
@@ -29,18 +30,23 @@ from ..scene import Scene, scene_paths
 
 __all__ = [
     "SCENE_SUFFIXES",
+    "USAGE",
     "ext_option",
     "fail",
     "file_language",
     "language_of",
     "read_or_exit",
     "read_path",
+    "require_paths",
     "scene_files",
     "set_debug",
     "trust_pragmas",
 ]
 
 _DEBUG = False
+
+#: The exit status of a usage error (click's): an unknown --ext, an input path that does not exist.
+USAGE = 2
 
 
 def set_debug(on: bool) -> None:
@@ -63,11 +69,23 @@ def ext_option(f):
 
 
 def language_of(exts: Sequence[str]) -> Language:
-    """The Language of ``--ext`` options; declaration errors exit 1 with their messages."""
+    """The Language of ``--ext`` options; declaration errors exit 1 with their messages, an
+    ``--ext`` that names no extension (an unknown name, a missing file) exits 2."""
     try:
         return load_language(exts)
     except SslangError as e:
-        fail(str(e))
+        fail(str(e), USAGE if any(_names_nothing(x) for x in exts) else 1)
+
+
+def _names_nothing(ext: str) -> bool:
+    """Whether ``--ext ext`` names no extension at all (a usage error), rather than one whose
+    declarations are invalid (bad input)."""
+    if is_path_extension(ext):
+        try:
+            return not Path(ext).is_file()
+        except OSError:  # a name too long for the file system
+            return True
+    return ext not in available_extensions()
 
 
 def fail(message: str, code: int = 1) -> NoReturn:
@@ -79,7 +97,8 @@ def fail(message: str, code: int = 1) -> NoReturn:
 
 
 def scene_files(paths: Iterable[str]) -> list[Path]:
-    """Files named (``-`` is stdin), and scene files (``*.ssl``, ``*.txt``) found under folders, sorted."""
+    """Files named (``-`` is stdin), and scene files (``*.ssl``, ``*.txt``) found under folders, sorted;
+    a folder without any exits 1."""
     out: list[Path] = []
     for p in map(Path, paths):
         if str(p) == "-":
@@ -91,12 +110,23 @@ def scene_files(paths: Iterable[str]) -> list[Path]:
             if unreadable:
                 e = unreadable[0]
                 raise click.BadParameter(f"{e.filename}: cannot read the folder: {e.strerror or e}", param_hint="FILE")
-            out.extend(scene_paths(p))
+            found = scene_paths(p)
+            if not found:  # otherwise nothing is checked and that reads as "ok"
+                suffixes = ", ".join(f"*{s}" for s in SCENE_SUFFIXES)
+                fail(f"{p}: no scene files ({suffixes}) in the folder")
+            out.extend(found)
         elif p.exists():
             out.append(p)
         else:
             raise click.BadParameter(f"{p}: no such file or folder", param_hint="FILE")
     return out
+
+
+def require_paths(*paths: str | Path) -> None:
+    """Exit 2 (a usage error, as click's ``exists=True``) at the first path that does not exist."""
+    for p in paths:
+        if not os.path.exists(p):
+            fail(f"{p}: no such file or folder", USAGE)
 
 
 def trust_pragmas() -> bool:
@@ -148,10 +178,10 @@ def check_path(lang: Language, path: str | Path, *, lenient: bool = False) -> tu
 
 
 def read_or_exit(lang: Language, path: str | Path, *, lenient: bool = False) -> Scene:
-    """:func:`read_path`, or print the diagnostics and exit 1."""
+    """:func:`read_path`, or print the diagnostics and exit 1 (2 when ``path`` does not exist)."""
     try:
         return read_path(lang, path, lenient=lenient)
     except SceneError as e:
         fail(str(e))
     except OSError as e:
-        fail(f"{path}: {e.strerror or e}")
+        fail(f"{path}: {e.strerror or e}", USAGE if isinstance(e, FileNotFoundError) else 1)

@@ -1,7 +1,8 @@
 """The ``sslang`` command line: a thin layer over the library.
 
 Exit status: 0 on success, 1 when an input is invalid (messages on stderr, each
-``FILE:LINE:COL: message``), 2 on a usage error. No traceback is ever shown for
+``FILE:LINE:COL: message``), 2 on a usage error (an unknown option or --ext
+extension, an input path that does not exist). No traceback is ever shown for
 bad input. ``--ext NAME`` (repeatable) selects extensions on every subcommand.
 
 Each group of subcommands lives in its own module of this package and is loaded

@@ -60,7 +60,7 @@ def train_command(config: str | None, resume: bool, force: bool, quiet: bool, **
     """
     flags = {k: v for k, v in flags.items() if not (isinstance(v, bool) and not v)}
     try:
-        recipe = recipe_from(config, flags)
+        recipe = recipe_from(config, flags, resume=resume)
         result = train(recipe, resume=resume, force=force, progress=not quiet)
     except SslangError as e:
         fail(str(e))

@@ -29,7 +29,7 @@ from ..errors import SslangError
 from ..language import Language, available_extensions, load_language
 from ..output import check_folder, check_output, write_atomic
 from ..scene import Scene
-from .inputs import SCENE_SUFFIXES, ext_option, fail, language_of, read_path
+from .inputs import SCENE_SUFFIXES, ext_option, fail, language_of, read_path, require_paths
 
 __all__ = [
     "CLOUD_SUFFIXES",
@@ -298,10 +298,11 @@ def _sampling(top_p: float | None, temperature: float | None, samples: int, beam
         raise click.UsageError("--beam N searches for the likeliest scene: no --top-p, --temperature or --samples")
     if top_p is not None:
         return Sampling(temperature=1.0, top_p=top_p)
-    if temperature is not None:
-        return Sampling(temperature=temperature) if temperature > 0 else GREEDY
+    if temperature is not None and temperature > 0:
+        return Sampling(temperature=temperature)
     if samples > 1:
-        raise click.UsageError("--samples K needs sampling: add --top-p P or --temperature T")
+        why = " (--temperature 0 is greedy)" if temperature is not None else ""
+        raise click.UsageError(f"--samples K needs sampling: add --top-p P or --temperature T > 0{why}")
     return GREEDY
 
 
@@ -441,6 +442,7 @@ def predict_command(
       sslang predict scans/ -o preds/ --model run/model.safetensors --beam 4
     """
     sampling = _sampling(top_p, temperature, samples, beam)
+    require_paths(*(i for i in inputs if i != "-"))
     try:
         sources = find_sources(inputs)
     except SslangError as e:
@@ -457,15 +459,19 @@ def predict_command(
     if existing and not force:
         more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
         fail(f"{existing[0]} exists{more}; use --force to overwrite")
+    prefix_root = Path(prefix_path) if prefix_path else None
     try:
         if not single_file:
             check_folder(out)
         for s in sources:
             if targets[s.name] is not None:
-                check_output(targets[s.name], force=force, inputs=[s.path] if s.kind == "cloud" else [])
+                # What the user wrote is never written over, even with --force: the cloud, a scene
+                # folder's ground truth, and the known entities of --prefix.
+                read = [s.path] if s.kind == "cloud" else [s.path / LANGUAGE_FILE]
+                known = None if prefix_root is None else _prefix_file(prefix_root, s)
+                check_output(targets[s.name], force=force, inputs=read + ([known] if known else []))
     except SslangError as e:
         fail(str(e))
-    prefix_root = Path(prefix_path) if prefix_path else None
     if prefix_root is not None and not prefix_root.is_dir() and len(sources) != 1:
         raise click.UsageError(
             f"--prefix {prefix_root} is one scene; {len(sources)} inputs need a folder of <scene>.txt"
@@ -533,8 +539,23 @@ def predict_command(
             bar.write(f"{s.path}: warning: {w}", file=sys.stderr)
         return pts, known
 
-    def write(s: Source, scene: Scene, logps: np.ndarray) -> None:
+    cap = min(max_tokens or predictor.model.config.max_length, predictor.model.config.max_length)
+    tok = predictor.automaton.tokenizer
+    longest = 2 + max((len(f) for f in getattr(tok, "fields", {}).values()), default=0)  # PART, command, values
+
+    def cut(tokens: np.ndarray, token_logprobs: np.ndarray) -> bool:
+        """The length budget ended the scene: its STOP was forced (log-probability 0: nothing else
+        fitted) with too few tokens left for another entity."""
+        return len(tokens) > 0 and float(token_logprobs[-1]) == 0.0 and len(tokens) + longest > cap
+
+    def write(s: Source, scene: Scene, logps: np.ndarray, tokens=None, token_logprobs=None) -> None:
         nonlocal written
+        if tokens is not None and cut(tokens, token_logprobs):
+            bar.write(
+                f"{s.path}: warning: cut at {cap} tokens (--max-tokens or the model's length), before the "
+                f"model ended the scene: {len(scene.entities)} entities written, more may be missing",
+                file=sys.stderr,
+            )
         text = scene_text(scene, logps, [*header, f"input: {s.path}"])
         target = targets[s.name]
         if target is None:
@@ -567,7 +588,7 @@ def predict_command(
                 batch_size=min(batch_size, len(sources)),
                 draft=draft,
             ):
-                write(ok[k], pred.scene, pred.entity_logprobs)
+                write(ok[k], pred.scene, pred.entity_logprobs, pred.tokens, pred.token_logprobs)
                 done.add(k)
                 bar.update(1)
         except SslangError as e:
@@ -580,21 +601,21 @@ def predict_command(
             pairs = [g for _, g in got if g is not None]
             if pairs:
                 try:
-                    preds = predict_clouds(
-                        predictor,
+                    preds = predictor.predict(
                         [g[0] for g in pairs],
                         sampling=sampling,
                         samples=samples,
                         beam=beam,
                         max_tokens=max_tokens,
                         seed=seed + written,
-                        prefixes=[g[1] for g in pairs] if prefix_root is not None else None,
-                        draft=draft,
+                        prefix=[g[1] for g in pairs] if prefix_root is not None else None,
+                        batch_size=len(pairs),
+                        **({} if draft is None else {"draft": draft}),
                     )
                 except SslangError as e:
                     fail(f"{', '.join(str(s.path) for s in ok)}: {e}")
-                for s, (scene, logps) in zip(ok, preds, strict=True):
-                    write(s, scene, logps)
+                for s, pred in zip(ok, preds, strict=True):
+                    write(s, pred.scene, pred.entity_logprobs, pred.tokens, pred.token_logprobs)
             bar.update(len(group))
     bar.close()
     seconds = time.perf_counter() - t0
@@ -639,7 +660,6 @@ def predict_clouds(
     from ..decoding import GREEDY
 
     extra = {} if draft is None else {"draft": draft}
-
     preds = predictor.predict(
         clouds,
         sampling=sampling or GREEDY,

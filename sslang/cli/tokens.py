@@ -13,7 +13,7 @@ from ..errors import SslangError
 from ..output import OutputError, atomic_path, check_output
 from ..reader import read_scene_bytes
 from ..tokenizer import checked_origin
-from .inputs import ext_option, fail, language_of, read_or_exit
+from .inputs import USAGE, ext_option, fail, language_of, read_or_exit
 
 
 def _origin(value: str | None) -> tuple[float, float, float] | None:
@@ -148,7 +148,9 @@ def detokenize(path: str, profile: str | None, origin: str | None, exts: tuple[s
         data = sys.stdin.buffer.read() if path == "-" else read_scene_bytes(path)
     except SslangError as e:  # too large, or not text
         fail(str(e))
-    except OSError as e:  # missing, a folder, unreadable
+    except FileNotFoundError as e:  # a usage error, as for every command's missing input
+        fail(f"{path}: {e.strerror or e}", USAGE)
+    except OSError as e:  # a folder, unreadable
         fail(f"{path}: {e.strerror or e}")
     try:
         payload = json.loads(data)

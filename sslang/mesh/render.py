@@ -18,6 +18,7 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -64,7 +65,13 @@ def _rgb(c: Sequence[int]) -> tuple[float, float, float]:
 
 
 def plot_plan(
-    ax: Axes, scene: Scene, color: str | None = None, label: str | None = None, *, labels: bool = True
+    ax: Axes,
+    scene: Scene,
+    color: str | None = None,
+    label: str | None = None,
+    *,
+    labels: bool = True,
+    options: CompileOptions | None = None,
 ) -> dict[str, tuple[float, float, float]]:
     """Draw the floor plan of ``scene`` on ``ax``; returns the colour of each extension command
     drawn in its own colour (for the legend).
@@ -73,12 +80,15 @@ def plot_plan(
     ``label`` names the scene in the legend; without, walls are grey, doors
     brown, windows blue, boxes coloured by class and an extension's commands
     (not walls, not joined to a wall or box) in their ``COLOR``. ``labels``
-    writes class and command names at their centres.
+    writes class and command names at their centres. ``options``: the compile options the plan
+    is drawn with (a wall written with thickness 0 takes their ``default_thickness``; boxes their
+    ``bbox_style``); leaves, panes and slabs are never drawn.
     """
     from matplotlib.patches import Arc, Polygon
 
     table = geometry_table(scene.language)
-    ctx = Context(scene, CompileOptions(door_leaves=False, window_panes=False))
+    base = options or CompileOptions()
+    ctx = Context(scene, dataclasses.replace(base, door_leaves=False, window_panes=False, slabs=False))
     mono = color is not None
     wall_fill = color if mono else WALL_FILL
     wall_alpha = 0.35 if mono else 1.0
@@ -284,13 +294,15 @@ def render_plan(
     names: tuple[str, str] = ("ground truth", "prediction"),
     dpi: int = 150,
     trajectory: np.ndarray | None = None,
+    options: CompileOptions | None = None,
 ) -> Path:
     """Write a floor-plan PNG of ``scene`` to ``out_path``; returns the path.
 
     ``compare``: a second scene drawn over the first in a second colour, the
     legend naming them ``names``. ``points``: an (N, 3) array or a file for
     :func:`load_points`, drawn under the plan. ``trajectory``: (N, 2+) device
-    positions, drawn as a path from a circle (start) to a square (end).
+    positions, drawn as a path from a circle (start) to a square (end). ``options``: see
+    :func:`plot_plan`.
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -310,7 +322,7 @@ def render_plan(
         ax.plot(*tr[-1, :2], "s", color=TRAJECTORY, ms=5, zorder=7)
         handles.append(Line2D([], [], color=TRAJECTORY, label="trajectory"))
     if compare is None:
-        own = plot_plan(ax, scene)
+        own = plot_plan(ax, scene, options=options)
         handles += [
             Patch(facecolor=WALL_FILL, edgecolor=WALL_EDGE, label="wall"),
             Line2D([], [], color=DOOR, label="door"),
@@ -325,8 +337,8 @@ def render_plan(
             for c in classes
         ]
     else:
-        plot_plan(ax, scene, color=COMPARE[0], label=names[0], labels=False)
-        plot_plan(ax, compare, color=COMPARE[1], label=names[1], labels=False)
+        plot_plan(ax, scene, color=COMPARE[0], label=names[0], labels=False, options=options)
+        plot_plan(ax, compare, color=COMPARE[1], label=names[1], labels=False, options=options)
         handles += [Patch(facecolor=c, alpha=0.5, edgecolor=c, label=n) for c, n in zip(COMPARE, names, strict=True)]
     if points is not None:
         handles.append(Line2D([], [], marker=".", ls="", color="#7a7a7a", label="points"))

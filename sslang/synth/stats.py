@@ -52,6 +52,7 @@ from .walk import RGB_AXIS, rooms_of, view_directions
 
 if TYPE_CHECKING:
     from ..ase import PointCloud
+    from ..language import Language
     from ..scene import Scene
     from ..trajectory import Trajectory
 
@@ -184,16 +185,21 @@ def scene_folders(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def dataset_stats(
-    paths: Sequence[str | Path], *, camera: tuple[float, float, float] = RGB_AXIS, limit: int | None = None
+    paths: Sequence[str | Path],
+    *,
+    camera: tuple[float, float, float] = RGB_AXIS,
+    limit: int | None = None,
+    language: Language | None = None,
 ) -> DatasetStats:
     """Statistics of the scene folders under ``paths`` (see the module docstring).
 
     ``camera`` is the view axis in the device frame that pitch and heading are measured on.
+    ``language`` reads the scenes (None: each folder's, from its manifest's extensions).
     """
     st = DatasetStats()
     st.sources = [str(p) for p in paths]
     for folder in scene_folders(paths)[:limit]:
-        f = load_scene_folder(folder, confidence=None)
+        f = load_scene_folder(folder, confidence=None, language=language)
         st.scenes += 1
         if f.scene is not None:
             _layout(st, f.scene)
@@ -542,10 +548,15 @@ def _group(k: str, a: DatasetStats, b: DatasetStats | None) -> str:
 
 
 def plot_stats(
-    out: str | Path, datasets: Sequence[tuple[str, DatasetStats]], folders: Sequence[Sequence[Path]]
+    out: str | Path,
+    datasets: Sequence[tuple[str, DatasetStats]],
+    folders: Sequence[Sequence[Path]],
+    *,
+    language: Language | None = None,
 ) -> list[Path]:
     """Histograms of every statistic (one PNG per group) and top-down density maps of the first
-    scenes of each dataset under ``out``; returns the files written."""
+    scenes of each dataset under ``out`` (read with ``language``, as :func:`dataset_stats`);
+    returns the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -578,7 +589,7 @@ def plot_stats(
     if maps:
         fig, axes = plt.subplots(1, len(maps), figsize=(4.5 * len(maps), 4.5), squeeze=False)
         for ax, (label, folder) in zip(axes.ravel(), maps, strict=True):
-            f = load_scene_folder(folder)
+            f = load_scene_folder(folder, language=language)
             if f.points is not None and len(f.points):
                 ax.hist2d(f.points.xyz[:, 0], f.points.xyz[:, 1], bins=150, cmap="magma", norm="log")
             if f.trajectory is not None:
