@@ -110,6 +110,9 @@ class Real(ValueType):
 
     def check(self, value: object) -> str:
         v = float(value)  # type: ignore[arg-type]
+        if math.isinf(v) and isinstance(value, float):
+            # Text reaches here as inf only by overflow (``1e400``): ``inf`` itself fails to parse.
+            return f"a number too large for a float (beyond ±1.8e308): {self.describe()}"
         if not math.isfinite(v):
             return f"{v} is not allowed: values must be finite numbers"
         if v < self.min and self.min == 0.0 and self.unit == "m":

@@ -239,3 +239,12 @@ def test_duplicate_ids_name_the_first_line_in_file_order(base):
     text += _W.format(0) + "\n"  # the first takes the general path (two spaces), the second the fast one
     with pytest.raises(SceneError, match=r"<string>:2:15: error: duplicate id 0: .* already defined on line 1"):
         base.read(text)
+
+
+def test_a_number_that_overflows_a_float_is_out_of_range_not_inf(base):
+    text = "make_wall, id=0, a_x=1e400, a_y=0.0, a_z=0.0, b_x=4.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    with pytest.raises(SceneError) as e:
+        base.read(text)
+    assert "<string>:1:22: error: make_wall a_x: a number too large for a float" in str(e.value)
+    with pytest.raises(SceneError, match="inf is not allowed: values must be finite numbers"):
+        base.read(text.replace("1e400", "inf"))

@@ -170,7 +170,9 @@ def compile_command(
     except SslangError as e:
         fail(str(e))
     n_tri = sum(len(n.faces) for n in model.nodes.values())
-    click.echo(f"{out}: {len(model.nodes)} nodes, {n_tri} triangles", err=True)
+    # OBJ, PLY and STL hold one mesh: their union, triangulated again (its count differs).
+    merged = " merged into one mesh" if kind in ("obj", "ply", "stl") else ""
+    click.echo(f"{out}: {len(model.nodes)} nodes of {n_tri} triangles{merged}", err=True)
 
 
 @click.command("render")
