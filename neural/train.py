@@ -1317,7 +1317,9 @@ def _parser() -> argparse.ArgumentParser:
         "--rdzv-endpoint=HOST:29500 -m sslang.neural.train --data DIR --out RUN",
     )
     p.add_argument("--config", help="Model preset or recipe file (TOML/JSON).")
-    p.add_argument("--resume", action="store_true", help="Continue the run in --out.")
+    p.add_argument(
+        "--resume", action="store_true", help="Continue the run in --out, with its recorded recipe (flags change it)."
+    )
     p.add_argument("--force", action="store_true", help="Start over in a non-empty --out.")
     p.add_argument("--quiet", "-q", action="store_true", help="No progress bar.")
     for flag, name, typ, multiple, help_ in RECIPE_OPTIONS:

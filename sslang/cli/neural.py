@@ -19,7 +19,7 @@ _CLUSTER_HELP = """
 Examples:
   sslang synth --out data --scenes 2000 --workers 2
   sslang train --data data --out run --config small --steps 3000
-  sslang train --config recipe.toml --out run --resume         # after a kill
+  sslang train --out run --resume                              # after a kill
   sslang train --init base/model.safetensors --ext mycmd.lark --data data-mycmd --out ft
 
 \b
@@ -48,7 +48,11 @@ def _recipe_options(f):
 
 @click.command("train", epilog=_CLUSTER_HELP)
 @click.option("--config", "config", metavar="PRESET|FILE", help="A model preset (tiny, small, paper) or a recipe file.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue the run in --out from its last checkpoint, with its recorded recipe (flags given change it).",
+)
 @click.option("--force", is_flag=True, help="Start over in a non-empty --out (deletes its run files).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @_recipe_options
