@@ -22,6 +22,7 @@ so every generated sequence is grammar-constrained; :meth:`SceneScriptModel.gene
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -100,6 +101,23 @@ class ModelConfig:
             kind = {"bool": bool, "int": int, "float": (int, float)}.get(str(f.type))
             if kind is not None and (not isinstance(v, kind) or (kind is not bool and isinstance(v, bool))):
                 raise ValueError(f"{f.name} must be {str(f.type).replace('bool', 'true or false')} (got {v!r})")
+        if not isinstance(self.enc_channels, tuple) or not self.enc_channels:
+            raise ValueError(
+                f"enc_channels must be a list of encoder widths, one per level (got {self.enc_channels!r})"
+            )
+        at_least = {"d_model": 1, "n_layers": 1, "n_heads": 1, "d_ff": 1, "max_length": 2, "enc_blocks": 0}
+        at_least |= {"stem_blocks": 0, "groups": 1, "fourier_bands": 0}
+        for name, low in at_least.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name} must be at least {low} (got {getattr(self, name)})")
+        if any(not isinstance(c, int) or isinstance(c, bool) or c < 1 for c in self.enc_channels):
+            raise ValueError(f"enc_channels must be positive integers (got {list(self.enc_channels)})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1) (got {self.dropout})")
+        if self.stem_kernel < 1 or self.stem_kernel % 2 == 0:
+            raise ValueError(f"stem_kernel must be an odd size (a submanifold convolution's; got {self.stem_kernel})")
+        if not (math.isfinite(self.extent_m) and self.extent_m > 0):
+            raise ValueError(f"extent_m must be a positive length in m (got {self.extent_m})")
         if self.refiner < 0 or self.refiner % 4:
             raise ValueError(f"refiner must be 0 (none) or a positive multiple of 4, its heads (got {self.refiner})")
         if self.refiner_neighbours < 1:
@@ -131,7 +149,11 @@ def config_from_dict(d: dict[str, Any]) -> ModelConfig:
         raise ValueError(f"unknown model config keys: {', '.join(extra)} (known: {', '.join(sorted(known))})")
     d = dict(d)
     if "enc_channels" in d:
-        d["enc_channels"] = tuple(int(c) for c in d["enc_channels"])
+        if not isinstance(d["enc_channels"], list | tuple):
+            raise ValueError(
+                f"enc_channels must be a list of encoder widths, one per level (got {d['enc_channels']!r})"
+            )
+        d["enc_channels"] = tuple(d["enc_channels"])
     return ModelConfig(**d)
 
 

@@ -270,7 +270,10 @@ def recipe_from(
     try:
         config_from_dict({**PRESETS[r.model].as_dict(), **r.model_overrides})
     except (ValueError, TypeError) as e:
-        check(False, "model", f"model config: {e}")
+        # At the [model] key the message names (its first word, or an unknown key), else the table.
+        words = re.findall(r"\w+", str(e))
+        named = [k for k in r.model_overrides if k in words]
+        raise SslangError(f"{src.where(named[0] if named else 'model')}error: model config: {e}") from None
     check(r.order in ORDERS, "order", f"order must be one of {', '.join(ORDERS)} (got {r.order!r})")
     check(r.precision in PRECISIONS, "precision", f"precision must be {' or '.join(PRECISIONS)} (got {r.precision!r})")
     check(
@@ -417,20 +420,25 @@ def _all_sum(x: torch.Tensor, d: _Dist) -> torch.Tensor:
 # -- the run folder ----------------------------------------------------------------------
 
 
-def _prepare_run(out: Path, resume: bool, force: bool) -> None:
+def _check_run(out: Path, resume: bool, force: bool) -> None:
+    """Refuse a run folder that may not be written (nothing is changed yet)."""
     if not out.exists():
-        out.mkdir(parents=True)
         return
     if not out.is_dir():
         raise SslangError(f"{out}: exists and is not a folder")
-    entries = list(out.iterdir())
     if resume:
         if not (out / STATE_FILE).is_file():
             raise SslangError(f"{out}: nothing to resume (no {STATE_FILE})")
         return
-    if entries and not force:
+    if any(out.iterdir()) and not force:
         raise SslangError(f"{out}: not empty; use --resume to continue its run, or --force to start over")
-    if force:
+
+
+def _start_run(out: Path, resume: bool, force: bool) -> None:
+    """Make the run folder, or with ``force`` clear the last run's files from it: only once the
+    recipe, the data and the model are known to be good, so that a refused run deletes nothing."""
+    out.mkdir(parents=True, exist_ok=True)
+    if force and not resume:
         for name in RUN_FILES:
             p = out / name
             if p.is_dir():
@@ -821,8 +829,7 @@ def train(
     if recipe.init:
         _check_init_extensions(recipe.init, language)
     if d.main:
-        _prepare_run(out, resume, force)
-    _barrier(d)
+        _check_run(out, resume, force)
     folders = find_scene_folders(recipe.data)
     if recipe.val:
         train_folders, val_folders = folders, find_scene_folders(recipe.val)
@@ -888,7 +895,12 @@ def train(
                 file=sys.stderr,
             )
     if len(train_set) == 0:
-        raise SslangError("no usable training scenes (see the warnings above)")
+        why = [f"{len(folders)} scene folder(s) found"]
+        if len(val_folders) and not recipe.val:
+            why.append(f"{len(val_folders)} held out for validation (--val-fraction {recipe.val_fraction:g})")
+        if train_set.skipped or train_set.unseen:
+            why.append(f"{len(train_set.skipped) + len(train_set.unseen)} left out (see the warnings above)")
+        raise SslangError(f"no usable training scenes: {', '.join(why)}")
     if recipe.batch_size % d.world:
         raise SslangError(f"batch_size {recipe.batch_size} is not a multiple of the {d.world} processes")
 
@@ -924,6 +936,9 @@ def train(
     lengths = train_set.lengths()
     voxel_counts = train_set.voxel_counts()
     data_info = _data_hashes(recipe.data, train_folders)
+    if d.main:
+        _start_run(out, resume, force)
+    _barrier(d)
     writer = _tensorboard(out, recipe, d)
     end = recipe.stop_at or recipe.steps  # the last step this process runs
     if step > end:

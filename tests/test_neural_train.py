@@ -85,14 +85,25 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         ("distance_loss = nan\n", ":1:1: error: distance_loss must be a finite number >= 0 (got nan)"),
         ('data = ["a", 3]\n', ":1:1: error: data must be a list of strings, got ['a', 3] (a list)"),
         ('steps = 5\n[model]\npreset = "huge"\n', ":3:1: error: unknown model preset 'huge'"),
-        ("[model]\nd_model = 100\nn_heads = 3\n", ":1:1: error: model config: d_model 100 must be a multiple"),
+        ("[model]\nd_model = 100\nn_heads = 3\n", ":2:1: error: model config: d_model 100 must be a multiple"),
         (
             '[model]\nposition_moments = "yes"\n',
-            ":1:1: error: model config: position_moments must be true or false (got 'yes')",
+            ":2:1: error: model config: position_moments must be true or false (got 'yes')",
         ),
-        ("[model]\nd_model = 64.0\n", ":1:1: error: model config: d_model must be int (got 64.0)"),
-        ("[model]\nn_layers = true\n", ":1:1: error: model config: n_layers must be int (got True)"),
-        ("[model]\nrefiner = 30\n", ":1:1: error: model config: refiner must be 0 (none) or a positive multiple of 4"),
+        ("[model]\nd_model = 64.0\n", ":2:1: error: model config: d_model must be int (got 64.0)"),
+        ("[model]\nn_layers = true\n", ":2:1: error: model config: n_layers must be int (got True)"),
+        ("[model]\nrefiner = 30\n", ":2:1: error: model config: refiner must be 0 (none) or a positive multiple of 4"),
+        # Each [model] value is checked where it is written, not when torch meets it.
+        (
+            '[model]\npreset = "tiny"\n\ndropout = 1.5\n',
+            ":4:1: error: model config: dropout must be in [0, 1) (got 1.5)",
+        ),
+        ("[model]\nd_model = -32\n", ":2:1: error: model config: d_model must be at least 1 (got -32)"),
+        ("[model]\nstem_kernel = 4\n", ":2:1: error: model config: stem_kernel must be an odd size"),
+        ("[model]\nenc_channels = []\n", ":2:1: error: model config: enc_channels must be a list of encoder widths"),
+        ("[model]\nenc_channels = 8\n", ":2:1: error: model config: enc_channels must be a list of encoder widths"),
+        ("[model]\nextent_m = 0\n", ":2:1: error: model config: extent_m must be a positive length in m (got 0)"),
+        ("[model]\nd_modle = 32\n", ":2:1: error: model config: unknown model config keys: d_modle"),
         ("refine_weight = -1.0\n", ":1:1: error: refine_weight must be a finite number >= 0 (got -1.0)"),
         ("steps = [\n", ": error: not a valid recipe ("),
         ('precision = "fp16"\n', ":1:1: error: precision must be fp32 or bf16 (got 'fp16')"),
@@ -255,6 +266,22 @@ def test_the_run_folder_is_never_overwritten_silently(rooms, tmp_path):
     assert "step         2" in info.output and "make_wall, make_door, make_window, make_bbox" in info.output
     bad = runner.invoke(cli, ["model", "info", str(out / "notes.txt")])
     assert bad.exit_code == 1 and "not a readable safetensors file" in bad.output
+
+
+def test_a_refused_run_deletes_nothing(rooms, tmp_path):
+    # --force clears the last run's files only once the new run is known to start: a run refused for
+    # its data leaves the old one as it was; an --ext that names nothing is a usage error.
+    runner = CliRunner()
+    args = ["train", "--config", "tiny", "--data", str(rooms / "data"), "--cache-dir", str(rooms / "cache"), "-q"]
+    run_dir = tmp_path / "run"
+    assert runner.invoke(cli, [*args, "--steps", "1", "--out", str(run_dir)]).exit_code == 0
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    res = runner.invoke(cli, [*args, "--steps", "1", "--out", str(run_dir), "--force", "--val-fraction", "0.9"])
+    assert res.exit_code == 1 and "no usable training scenes: 4 scene folder(s) found, 4 held out" in res.output
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+    res = runner.invoke(cli, [*args, "--out", str(tmp_path / "new"), "--ext", "nosuch"])
+    assert res.exit_code == 2 and "unknown extension 'nosuch'" in res.output
+    assert not (tmp_path / "new").exists()
 
 
 def test_resume_continues_the_recorded_run(rooms, tmp_path):

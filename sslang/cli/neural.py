@@ -10,7 +10,7 @@ import click
 from ..errors import SslangError
 from ..neural.checkpoint import read_metadata
 from ..neural.train import RECIPE_OPTIONS, recipe_from, train
-from .inputs import fail
+from .inputs import fail, language_of
 
 __all__ = ["model_group", "train_command"]
 
@@ -63,6 +63,8 @@ def train_command(config: str | None, resume: bool, force: bool, quiet: bool, **
     language) and state.safetensors (for --resume).
     """
     flags = {k: v for k, v in flags.items() if not (isinstance(v, bool) and not v)}
+    if flags.get("ext"):
+        language_of(flags["ext"])  # an --ext that names nothing is a usage error (exit 2), as everywhere
     try:
         recipe = recipe_from(config, flags, resume=resume)
         result = train(recipe, resume=resume, force=force, progress=not quiet)

@@ -21,13 +21,21 @@ __all__ = ["scan_command", "stats_command"]
 @click.command("stats")
 @click.argument("dirs", nargs=-1, required=True, type=click.Path())
 @click.option(
-    "--compare", "compare", multiple=True, type=click.Path(), help="A second dataset, printed beside (repeatable)."
+    "--compare",
+    "compare",
+    multiple=True,
+    type=click.Path(),
+    help="A second dataset, printed beside (repeatable: the folders given together are that one dataset, as DIR...).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout.")
 @click.option(
     "--plots", "plots", type=click.Path(file_okay=False), help="Write histograms and top-down density maps here."
 )
-@click.option("--limit", type=click.IntRange(min=1), help="Read at most this many scenes of each dataset.")
+@click.option(
+    "--limit",
+    type=click.IntRange(min=1),
+    help="Read at most this many scenes of each dataset (DIR..., and --compare's).",
+)
 @click.option("--force", is_flag=True, help="Write figures into a --plots folder that is not empty.")
 @ext_option
 def stats_command(
