@@ -36,6 +36,7 @@ never silent clamping.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -477,6 +478,21 @@ def _located(scene: Scene, err: TokenizeError) -> TokenizeError:
     return TokenizeError([Diagnostic(scene.filename, line, col, str(err), e.source)])
 
 
+def _written_key(e: Entity, key: str, value: object) -> str:
+    """The key under which ``value`` stands in ``e``'s source line: ``key``, or its twin corner
+    (``a_x`` / ``b_x``) where the profile's canonical form swapped a wall's corners."""
+    twin = {"a": "b", "b": "a"}.get(key[:1]) + key[1:] if key[:2] in ("a_", "b_") else None
+    for k in (key, twin):
+        m = re.search(rf"(?:^|[,\s]){re.escape(k)}\s*=\s*([^,\s#]+)", e.source or "") if k else None
+        if m is not None:
+            try:
+                if float(m.group(1)) == float(value):  # type: ignore[arg-type]
+                    return k
+            except ValueError:
+                pass
+    return key
+
+
 def _where(e: Entity) -> str:
     ident = f" {e.id}" if e.id is not None else ""
     line = f" (line {e.line})" if e.line else ""
@@ -705,10 +721,11 @@ class AseTokenizer(Tokenizer):
             # (real walls can sit a little outside their cloud's minimum corner); one further below
             # would be a negative bin there, silently garbage, so it is an error here.
             if not (-1 < q < self.num_bins):  # (nan and ±inf included)
+                key = _written_key(e, f.key, v)
                 raise _range_error(
                     e,
-                    f.key,
-                    f"{f.key}={v} is outside the ase range [{lo:g}, {hi:g}]"
+                    key,
+                    f"{key}={v} is outside the ase range [{lo:g}, {hi:g}]"
                     + (" after the origin shift (set --origin to the point cloud's minimum corner)" if t.axis else ""),
                 )
             return int(q)

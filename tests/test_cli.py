@@ -130,6 +130,11 @@ def test_tokenize_error_is_located():
     wall = "make_wall, id=0, a_x=0.0, a_y=0.0, a_z=0.0, b_x=40.0, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
     r = run("tokenize", "-", "--profile", "ase", "--json", input=wall)
     assert r.exit_code == 1 and "make_wall 0 (line 1): b_x=40.0 is outside the ase range" in r.stderr
+    # The profile writes a wall's corners in order (a before b): the error names the key the value
+    # was written under, and its caret stands under it.
+    swapped = "make_wall, id=2, a_x=3.5, a_y=0.0, a_z=0.0, b_x=-2.4, b_y=0.0, b_z=0.0, height=2.5, thickness=0.0\n"
+    r = run("tokenize", "-", "--profile", "ase", "--origin", "0,0,0", "--json", input=swapped)
+    assert r.exit_code == 1 and "<stdin>:1:49: error: make_wall 2 (line 1): b_x=-2.4 is outside" in r.stderr, r.stderr
 
 
 def test_detokenize_rejects_bad_json_and_other_languages(tmp_path):
@@ -163,6 +168,10 @@ def test_commands_and_grammar_are_generated_from_declarations():
     g = run("grammar", "--ext", "prim").stdout
     assert "make_prim:" in g and "%extend command: make_prim" in g
     assert "prim" in run("extensions").stdout
+    stairs = Path(__file__).resolve().parents[1] / "examples" / "stairs" / "stairs.lark"
+    listed = run("extensions", "--ext", str(stairs))
+    assert listed.exit_code == 0 and f"stairs         {stairs} (--ext)" in listed.stdout
+    assert run("extensions", "--ext", "nosuch").exit_code == 2
 
 
 def test_user_extension_by_path(tmp_path):

@@ -104,7 +104,14 @@ def grammar(exts: tuple[str, ...]) -> None:
 
 
 @click.command()
-def extensions() -> None:
-    """List the extensions --ext accepts."""
-    for name, where in available_extensions().items():
+@ext_option
+def extensions(exts: tuple[str, ...]) -> None:
+    """List the extensions --ext accepts by name, and those --ext selects here by path (checked)."""
+    lang = language_of(exts)
+    known = available_extensions()
+    for name, where in known.items():
         click.echo(f"{name:<14} {where}")
+    for name in lang.extensions:
+        if name not in known:
+            files = sorted({f.name for f in lang.fragments if f.extension == name and f.name.endswith(".lark")})
+            click.echo(f"{name:<14} {', '.join(files)} (--ext)")

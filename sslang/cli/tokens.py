@@ -47,7 +47,9 @@ def _origin(value: str | None) -> tuple[float, float, float] | None:
 )
 @click.option("--json", "as_json", is_flag=True, help='Print {"tokens": [...], "slots": [...]} (one file).')
 @click.option("-o", "--output", type=click.Path(dir_okay=False), help="Corpus .npz (when FILE is a folder).")
-@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes for a corpus.")
+@click.option(
+    "--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Worker processes for a corpus."
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @click.option("--skip-invalid", is_flag=True, help="Corpus: leave out invalid scenes (listed) instead of failing.")
 @ext_option
