@@ -233,7 +233,11 @@ def recipe_from(
 
                     data = tomllib.loads(text)
             except ValueError as e:
-                raise SslangError(f"{p}: error: not a valid recipe ({e})") from None
+                # tomllib says "(at line L, column C)", json "line L column C": both become FILE:L:C.
+                m = re.search(r"line (\d+),? column (\d+)", str(e))
+                where = f"{p}:{m.group(1)}:{m.group(2)}: " if m else f"{p}: "
+                why = re.sub(r"\s*\(at line \d+, column \d+\)|: line \d+ column \d+ \(char \d+\)", "", str(e))
+                raise SslangError(f"{where}error: not a valid recipe ({why})") from None
             if not isinstance(data, dict):
                 raise SslangError(f"{p}: error: a recipe is a table of keys, got {type(data).__name__}")
             if isinstance(data.get("model"), dict):

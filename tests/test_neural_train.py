@@ -106,6 +106,7 @@ def test_a_stage_stopped_early_keeps_its_schedule(rooms, tmp_path):
         ("[model]\nd_modle = 32\n", ":2:1: error: model config: unknown model config keys: d_modle"),
         ("refine_weight = -1.0\n", ":1:1: error: refine_weight must be a finite number >= 0 (got -1.0)"),
         ("steps = [\n", ": error: not a valid recipe ("),
+        ("steps = 10\nsteps = 11\n", ":2:11: error: not a valid recipe (Cannot overwrite a value)"),
         ('precision = "fp16"\n', ":1:1: error: precision must be fp32 or bf16 (got 'fp16')"),
     ],
 )
