@@ -282,6 +282,9 @@ def test_a_refused_run_deletes_nothing(rooms, tmp_path):
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
     res = runner.invoke(cli, [*args, "--out", str(tmp_path / "new"), "--ext", "nosuch"])
     assert res.exit_code == 2 and "unknown extension 'nosuch'" in res.output
+    for bad, message in (("--steps=-1", "steps must be >= 1"), ("--lr=nan", "lr must be a finite number")):
+        res = runner.invoke(cli, [*args, "--out", str(tmp_path / "new"), bad])
+        assert res.exit_code == 2 and message in res.output  # a flag's bad value is a usage error
     assert not (tmp_path / "new").exists()
 
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import click
 
 from ..errors import SslangError
 from ..neural.checkpoint import read_metadata
 from ..neural.train import RECIPE_OPTIONS, recipe_from, train
-from .inputs import fail, language_of
+from .inputs import USAGE, fail, language_of
 
 __all__ = ["model_group", "train_command"]
 
@@ -67,6 +68,12 @@ def train_command(config: str | None, resume: bool, force: bool, quiet: bool, **
         language_of(flags["ext"])  # an --ext that names nothing is a usage error (exit 2), as everywhere
     try:
         recipe = recipe_from(config, flags, resume=resume)
+    except SslangError as e:
+        # A bad value in the recipe file is bad input (1); one on the command line, or a --config
+        # that is neither a preset nor a file, is a usage error (2).
+        in_file = config is not None and Path(config).is_file() and str(e).startswith(str(config))
+        fail(str(e), 1 if in_file else USAGE)
+    try:
         result = train(recipe, resume=resume, force=force, progress=not quiet)
     except SslangError as e:
         fail(str(e))
