@@ -105,9 +105,8 @@ class ModelConfig:
             raise ValueError(
                 f"enc_channels must be a list of encoder widths, one per level (got {self.enc_channels!r})"
             )
-        at_least = {"d_model": 1, "n_layers": 1, "n_heads": 1, "d_ff": 1, "max_length": 2, "enc_blocks": 0}
-        at_least |= {"stem_blocks": 0, "groups": 1, "fourier_bands": 0}
-        for name, low in at_least.items():
+        at_least = dict(d_model=1, n_layers=1, n_heads=1, d_ff=1, max_length=2, enc_blocks=0, stem_blocks=0, groups=1)
+        for name, low in {**at_least, "fourier_bands": 0}.items():
             if getattr(self, name) < low:
                 raise ValueError(f"{name} must be at least {low} (got {getattr(self, name)})")
         if any(not isinstance(c, int) or isinstance(c, bool) or c < 1 for c in self.enc_channels):
@@ -148,11 +147,7 @@ def config_from_dict(d: dict[str, Any]) -> ModelConfig:
     if extra:
         raise ValueError(f"unknown model config keys: {', '.join(extra)} (known: {', '.join(sorted(known))})")
     d = dict(d)
-    if "enc_channels" in d:
-        if not isinstance(d["enc_channels"], list | tuple):
-            raise ValueError(
-                f"enc_channels must be a list of encoder widths, one per level (got {d['enc_channels']!r})"
-            )
+    if isinstance(d.get("enc_channels"), list):  # JSON and TOML have lists; anything else __post_init__ refuses
         d["enc_channels"] = tuple(d["enc_channels"])
     return ModelConfig(**d)
 

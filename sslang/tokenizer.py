@@ -481,15 +481,14 @@ def _located(scene: Scene, err: TokenizeError) -> TokenizeError:
 def _written_key(e: Entity, key: str, value: object) -> str:
     """The key under which ``value`` stands in ``e``'s source line: ``key``, or its twin corner
     (``a_x`` / ``b_x``) where the profile's canonical form swapped a wall's corners."""
-    twin = {"a": "b", "b": "a"}.get(key[:1]) + key[1:] if key[:2] in ("a_", "b_") else None
-    for k in (key, twin):
-        m = re.search(rf"(?:^|[,\s]){re.escape(k)}\s*=\s*([^,\s#]+)", e.source or "") if k else None
-        if m is not None:
-            try:
-                if float(m.group(1)) == float(value):  # type: ignore[arg-type]
-                    return k
-            except ValueError:
-                pass
+    twin = {"a": "b", "b": "a"}.get(key[:1], "") + key[1:] if key[:2] in ("a_", "b_") else None
+    for k in (key, twin) if twin and e.source else ():
+        _, col = e.position(k)
+        try:
+            if float(re.match(r"[^,\s#]*", e.source[col - 1 :]).group(0)) == float(value):  # type: ignore[arg-type,union-attr]
+                return k
+        except ValueError:
+            pass
     return key
 
 

@@ -242,22 +242,11 @@ def render_command(
             f = load_scene_folder(path, lang if exts else None)
         except SslangError as e:
             fail(str(e))
-        if f.scene is None:
-            fail(f"{path}: no ase_scene_language.txt to draw")
-        _compile(f.scene, opts)
-        name = title or Path(path).resolve().name
-        if f.points is not None:
-            name += f" ({len(f.points):,} points)"
+        if f.scene is not None:
+            _compile(f.scene, opts)
         try:
             with atomic_path(out) as tmp:
-                render.render_plan(
-                    f.scene,
-                    tmp,
-                    points=f.points.xyz if f.points is not None else None,
-                    title=name,
-                    trajectory=f.trajectory.positions if f.trajectory is not None else None,
-                    options=opts,
-                )
+                render.render_loaded_folder(path, f, tmp, title, options=opts)
         except SslangError as e:
             fail(str(e))
         click.echo(f"{out}: plan", err=True)

@@ -39,7 +39,6 @@ __all__ = [
     "default_model",
     "find_sources",
     "load_cloud",
-    "predict_clouds",
     "predict_command",
     "scene_text",
 ]
@@ -548,9 +547,11 @@ def predict_command(
         fitted) with too few tokens left for another entity."""
         return len(tokens) > 0 and float(token_logprobs[-1]) == 0.0 and len(tokens) + longest > cap
 
-    def write(s: Source, scene: Scene, logps: np.ndarray, tokens=None, token_logprobs=None) -> None:
+    def write(s: Source, pred: Any) -> None:
+        """Write ``pred`` (a Prediction) for ``s``, warning when the length budget cut it."""
         nonlocal written
-        if tokens is not None and cut(tokens, token_logprobs):
+        scene, logps = pred.scene, pred.entity_logprobs
+        if cut(pred.tokens, pred.token_logprobs):
             bar.write(
                 f"{s.path}: warning: cut at {cap} tokens (--max-tokens or the model's length), before the "
                 f"model ended the scene: {len(scene.entities)} entities written, more may be missing",
@@ -588,7 +589,7 @@ def predict_command(
                 batch_size=min(batch_size, len(sources)),
                 draft=draft,
             ):
-                write(ok[k], pred.scene, pred.entity_logprobs, pred.tokens, pred.token_logprobs)
+                write(ok[k], pred)
                 done.add(k)
                 bar.update(1)
         except SslangError as e:
@@ -610,12 +611,12 @@ def predict_command(
                         seed=seed + written,
                         prefix=[g[1] for g in pairs] if prefix_root is not None else None,
                         batch_size=len(pairs),
-                        **({} if draft is None else {"draft": draft}),
+                        draft=draft,
                     )
                 except SslangError as e:
                     fail(f"{', '.join(str(s.path) for s in ok)}: {e}")
                 for s, pred in zip(ok, preds, strict=True):
-                    write(s, pred.scene, pred.entity_logprobs, pred.tokens, pred.token_logprobs)
+                    write(s, pred)
             bar.update(len(group))
     bar.close()
     seconds = time.perf_counter() - t0
@@ -634,41 +635,3 @@ def _describe(sampling: Any, samples: int, beam: int, seed: int) -> str:
         return "greedy"
     what = f"temperature {sampling.temperature:g}" + (f", top-p {sampling.top_p:g}" if sampling.top_p < 1 else "")
     return what + (f", best of {samples} samples" if samples > 1 else "") + f", seed {seed}"
-
-
-def predict_clouds(
-    predictor: Any,
-    clouds: Sequence[np.ndarray],
-    *,
-    sampling: Any = None,
-    samples: int = 1,
-    beam: int = 1,
-    max_tokens: int | None = None,
-    seed: int = 0,
-    prefixes: Sequence[Scene | None] | None = None,
-    draft: int | None = None,
-) -> list[tuple[Scene, np.ndarray]]:
-    """(scene in world coordinates, one log-probability per entity) for each (N, 3) world cloud, decoded in
-    one batch with a :class:`sslang.neural.inference.Predictor`'s model and automaton.
-
-    The mask knows each cloud's origin (its minimum corner), so every coordinate lands inside the
-    declared ranges once shifted back. ``prefixes`` (one Scene or None per cloud, in world coordinates)
-    are completed rather than predicted from nothing. ``beam`` > 1 is beam search; ``samples`` > 1 keeps,
-    per cloud, the sample of the highest mean token log-probability. ``draft``: see
-    :meth:`~sslang.neural.inference.Predictor.predict` (None: its default).
-    """
-    from ..decoding import GREEDY
-
-    extra = {} if draft is None else {"draft": draft}
-    preds = predictor.predict(
-        clouds,
-        sampling=sampling or GREEDY,
-        samples=samples,
-        beam=beam,
-        max_tokens=max_tokens,
-        seed=seed,
-        prefix=None if prefixes is None else list(prefixes),
-        batch_size=max(1, len(clouds)),
-        **extra,
-    )
-    return [(p.scene, p.entity_logprobs) for p in preds]

@@ -4,16 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import click
 
 from ..errors import SslangError
 from ..synth.styles import DEFAULT_STYLE, STYLES
 from .inputs import ext_option, fail, language_of, require_paths
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["scan_command", "stats_command"]
 

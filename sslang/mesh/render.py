@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..ase import load_points, load_scene_folder
+from ..ase import AseFolder, load_points, load_scene_folder
 from ..errors import SslangError
 from .compiler import CompileOptions, class_color, command_color, geometry_parts, geometry_table
 from .context import Context, is_wall_like
@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from ..scene import Entity, Scene
     from .compiler import CompiledScene
 
-__all__ = ["load_points", "plot_plan", "render_3d", "render_folder", "render_plan"]
+__all__ = ["load_points", "plot_plan", "render_3d", "render_folder", "render_loaded_folder", "render_plan"]
 
 WALL_FILL = "#b8b8b0"
 WALL_EDGE = "#3a3a3a"
@@ -480,7 +480,20 @@ def render_folder(
     >>> render_folder(scene_dir(root, 0), root / "p.png").stat().st_size > 1000
     True
     """
-    f = load_scene_folder(folder, language)  # type: ignore[arg-type]
+    return render_loaded_folder(folder, load_scene_folder(folder, language), out_path, title, dpi=dpi)  # type: ignore[arg-type]
+
+
+def render_loaded_folder(
+    folder: str | Path,
+    f: AseFolder,
+    out_path: str | Path,
+    title: str | None = None,
+    *,
+    dpi: int = 150,
+    options: CompileOptions | None = None,
+) -> Path:
+    """:func:`render_folder` of a scene folder already read (``f``, from ``folder``), its plan drawn
+    with ``options`` (see :func:`plot_plan`)."""
     if f.scene is None:
         raise SslangError(f"{folder}: no ase_scene_language.txt to draw")
     pts = f.points.xyz if f.points is not None else None
@@ -488,4 +501,4 @@ def render_folder(
     name = title or Path(folder).resolve().name
     if f.points is not None:
         name += f" ({len(f.points):,} points)"
-    return render_plan(f.scene, out_path, points=pts, title=name, dpi=dpi, trajectory=traj)
+    return render_plan(f.scene, out_path, points=pts, title=name, dpi=dpi, trajectory=traj, options=options)
